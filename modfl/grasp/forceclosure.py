@@ -1,0 +1,127 @@
+"""Antipodal force closure of parallel-jaw grasps on a triangle mesh (GraspNet's min-friction score).
+
+graspnetAPI scores a grasp with Dex-Net: the two jaws start at ``c ± (w/2)·a`` — ``c = t + depth·R[:, 0]``
+is the fingertip-level centre and ``a = R[:, 1]`` the closing axis — and each marches the full width
+towards the other endpoint; its first surface crossing is its contact. With contacts p1, p2 and
+surface normals n1, n2, Nguyen's two-contact test holds for friction μ iff both cone angles
+``α_i = arccos(|n_i·(p_j − p_i)| / (|n_i| |p_j − p_i|))`` are ≤ arctan(μ). The score is the smallest μ
+in ``FRICTION_COEFS`` that passes, or −1 when none does or a contact is missing.
+
+Dex-Net finds contacts on a voxel SDF; here they come from exact raycasts against the mesh
+(open3d ``RaycastingScene``), one batched call for all grasps on an object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FRICTION_COEFS = np.array([0.2, 0.4, 0.6, 0.8, 1.0, 1.2])
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """Jaw contacts of G grasps; rows where ``found`` is False hold NaN."""
+
+    found: np.ndarray  # (G,) bool, both jaws hit the surface within the opening width
+    points: np.ndarray  # (G, 2, 3) contact points
+    normals: np.ndarray  # (G, 2, 3) unit surface normals at the contacts (sign irrelevant)
+
+
+def make_raycasting_scene(mesh):
+    """An open3d RaycastingScene over one mesh (legacy TriangleMesh or (vertices, triangles) arrays)."""
+    import open3d as o3d
+
+    if isinstance(mesh, tuple):
+        vertices, triangles = mesh
+    else:
+        vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+    )
+    return scene
+
+
+def find_contacts(scene, centers: np.ndarray, axes: np.ndarray, widths: np.ndarray) -> Contacts:
+    """Contacts of jaws closing from ``centers ± widths/2 · axes`` along the unit ``axes`` (G, 3)."""
+    import open3d as o3d
+
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    g = centers.shape[0]
+    widths = np.broadcast_to(np.asarray(widths, dtype=np.float64), (g,))
+    half = (widths / 2)[:, None]
+    # jaw 0 starts on the −axis side and closes along +axis; jaw 1 mirrors it.
+    origins = np.stack([centers - half * axes, centers + half * axes], axis=1)
+    directions = np.stack([axes, -axes], axis=1)
+    rays = np.concatenate([origins, directions], axis=2).reshape(-1, 6).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = hit["t_hit"].numpy().astype(np.float64).reshape(g, 2)
+    normals = hit["primitive_normals"].numpy().astype(np.float64).reshape(g, 2, 3)
+    jaw_found = np.isfinite(t_hit) & (t_hit <= widths[:, None])
+    found = jaw_found.all(axis=1) & (widths > 0)
+    points = origins + t_hit[..., None] * directions
+    points = np.where(found[:, None, None], points, np.nan)
+    normals = np.where(found[:, None, None], normals, np.nan)
+    return Contacts(found=found, points=points, normals=normals)
+
+
+def cone_angles(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(G, 2) angles between each contact's normal line and the line to the other contact (radians).
+
+    Coincident contacts give NaN (no closing line, so no closure).
+    """
+    d = points[:, 1] - points[:, 0]
+    d_norm = np.linalg.norm(d, axis=1)
+    n_norm = np.linalg.norm(normals, axis=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos0 = np.abs(np.einsum("gi,gi->g", normals[:, 0], d)) / (n_norm[:, 0] * d_norm)
+        cos1 = np.abs(np.einsum("gi,gi->g", normals[:, 1], -d)) / (n_norm[:, 1] * d_norm)
+    cos = np.stack([cos0, cos1], axis=1)
+    cos = np.where(d_norm[:, None] > 0, cos, np.nan)
+    return np.arccos(np.clip(cos, 0.0, 1.0))
+
+
+def min_friction_from_angles(max_angle: np.ndarray, coefs: np.ndarray = FRICTION_COEFS) -> np.ndarray:
+    """Smallest μ in ``coefs`` with max_angle ≤ arctan(μ), else −1 (NaN angles give −1)."""
+    coefs = np.sort(np.asarray(coefs, dtype=np.float64))
+    max_angle = np.asarray(max_angle, dtype=np.float64)
+    passes = max_angle[..., None] <= np.arctan(coefs)  # NaN compares False
+    first = np.argmax(passes, axis=-1)
+    return np.where(passes.any(axis=-1), coefs[first], -1.0)
+
+
+def mu_min_from_angles(max_angle: np.ndarray) -> np.ndarray:
+    """The continuous minimum friction tan(max α) that closes the grasp (inf when no contacts)."""
+    return np.where(np.isfinite(max_angle), np.tan(np.nan_to_num(max_angle, nan=np.pi / 2)), np.inf)
+
+
+def grasp_centers_and_axes(rotations: np.ndarray, translations: np.ndarray, depths: np.ndarray):
+    """Fingertip-level centres ``t + depth·R[:, 0]`` and closing axes ``R[:, 1]`` (Dex-Net convention)."""
+    rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    depths = np.broadcast_to(np.asarray(depths, dtype=np.float64), rotations.shape[:1])
+    centers = np.asarray(translations, dtype=np.float64).reshape(-1, 3) + depths[:, None] * rotations[:, :, 0]
+    return centers, rotations[:, :, 1]
+
+
+def grasp_min_friction(
+    scene,
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    widths: np.ndarray,
+    depths: np.ndarray,
+    coefs: np.ndarray = FRICTION_COEFS,
+) -> tuple[np.ndarray, np.ndarray, Contacts]:
+    """Min-friction score (G,) in ``coefs`` or −1, the max cone angle (G,), and the contacts.
+
+    Grasps must be in the mesh's frame (transform camera-frame grasps by the inverse object pose).
+    """
+    centers, axes = grasp_centers_and_axes(rotations, translations, depths)
+    contacts = find_contacts(scene, centers, axes, widths)
+    max_angle = cone_angles(contacts.points, contacts.normals).max(axis=1)
+    max_angle = np.where(contacts.found, max_angle, np.nan)
+    return min_friction_from_angles(max_angle, coefs), max_angle, contacts
