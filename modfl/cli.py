@@ -1,0 +1,257 @@
+"""modfl command line. Thin: parse, call the library, print.
+
+User errors (`modfl.errors.UserError`) print one line and exit 2; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from modfl.errors import ConfigError, UserError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="modfl: module-wise federated learning for multi-module robot models.")
+out = Console()
+err = Console(stderr=True)
+
+
+def _parse_extra(args: list[str]) -> dict[str, Any]:
+    """Plugin options given as --name value / --name=value / --flag / --no-flag (validated later by type)."""
+    extra: dict[str, Any] = {}
+    i = 0
+    while i < len(args):
+        a = args[i]
+        if not a.startswith("--") or a == "--":
+            raise ConfigError(f"unexpected argument {a!r}; options look like --name value")
+        body = a[2:]
+        if "=" in body:
+            name, val = body.split("=", 1)
+        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
+            name, val = body, args[i + 1]
+            i += 1
+        elif body.startswith("no-"):
+            name, val = body[3:], "false"
+        else:
+            name, val = body, "true"
+        extra[name.replace("-", "_")] = val
+        i += 1
+    return extra
+
+
+def _plugin_help(strategy: str | None, model: str | None) -> None:
+    from modfl.core import plugins
+    from modfl.session import DEFAULT_MODEL, DEFAULT_STRATEGY, plugin_params
+    s, m = strategy or DEFAULT_STRATEGY, model or DEFAULT_MODEL
+    try:
+        groups = plugin_params(s, m)
+        mspec = plugins.load("models", m)
+    except UserError as e:
+        err.print(f"[red]error:[/] {e}")
+        raise typer.Exit(2)
+    t = Table(title=f"options of strategy {s!r}, model {m!r} (presets: {', '.join(mspec.presets)}) and its task")
+    for c in ("from", "option", "type", "default", "help"):
+        t.add_column(c)
+    for sec, params in groups.items():
+        for p in params:
+            t.add_row(sec, p.flag, p.type.__name__, "-" if p.default is None else str(p.default), p.help)
+    out.print(t)
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+             add_help_option=False)
+def train(
+    ctx: typer.Context,
+    strategy: Optional[str] = typer.Option(None, help="strategy plugin (fedavg, iso, static, adaptive, ...)"),
+    zeta: Optional[int] = typer.Option(None, help="adaptive: number of modules trained in phase 2"),
+    modules: Optional[str] = typer.Option(None, help="static: phase-2 modules, e.g. 35 or view,grasp_head"),
+    model: Optional[str] = typer.Option(None, help="model plugin"),
+    preset: Optional[str] = typer.Option(None, help="model preset"),
+    clients: Optional[int] = typer.Option(None, help="number of clients n"),
+    rounds: Optional[int] = typer.Option(None, help="communication rounds R"),
+    local_epochs: Optional[int] = typer.Option(None, "--local-epochs", help="local epochs tau per phase"),
+    budget_gb: Optional[float] = typer.Option(None, "--budget-gb", help="stop before this many GB would be exceeded"),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", help="evaluate every k rounds (0 = only at end)"),
+    seed: Optional[int] = typer.Option(None, help="run seed"),
+    device: Optional[str] = typer.Option(None, help="torch device"),
+    out_dir: Optional[str] = typer.Option(None, "--out", help="parent directory of run directories (default runs)"),
+    name: Optional[str] = typer.Option(None, help="run name"),
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (a run's config.toml works)"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="resume the run in RUN_DIR from its last checkpoint"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
+    show_help: bool = typer.Option(False, "--help", "-h", help="show this help (with --strategy/--model: their options)"),
+) -> None:
+    """Train a federation. Strategy, model and task options (e.g. --phi, --tau1) are accepted as extra flags."""
+    if show_help:
+        out.print(ctx.get_help())
+        _plugin_help(strategy, model)
+        raise typer.Exit(0)
+    from modfl.reporting.progress import RunDisplay
+    from modfl.reporting.plots import write_plots
+    from modfl.session import resolve_config, resume_run, start_run
+
+    extra = _parse_extra(list(ctx.args))
+    if zeta is not None:
+        extra["zeta"] = zeta
+    if modules is not None:
+        extra["modules"] = modules
+    flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
+             "local_epochs": local_epochs, "budget_gb": budget_gb, "eval_every": eval_every, "seed": seed,
+             "device": device, "out": out_dir, "name": name}
+    display = RunDisplay(out if not as_json else err, quiet=as_json)
+    if resume is not None:
+        if config is not None:
+            raise ConfigError("--resume takes the run's own config.toml; do not pass --config with it")
+        asm, run_dir = resume_run(resume, flags, extra, hooks=display.hooks())
+    else:
+        cfg = resolve_config(flags, extra, config)
+        asm, run_dir = start_run(cfg, hooks=display.hooks())
+    fed = asm.federation
+    with display.live(total_rounds=fed.rounds, start_round=fed.state.next_round, clients=len(fed.client_ids)):
+        summary = fed.run()
+    fed.save_final()
+    summary.update({"model": asm.config["model"]["name"], "preset": asm.config["model"]["preset"],
+                    "run_dir": str(run_dir)})
+    from modfl.core.rundir import atomic_write_text
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(run_dir / "ledger.csv", fed.ledger.to_csv())
+    write_plots(run_dir, fed.metrics_lines, fed.ledger, asm.partition.names, asm.task.primary_metric)
+    if as_json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        display.summary(summary)
+
+
+@app.command()
+def cost(
+    model: Optional[str] = typer.Option(None, help="model plugin"),
+    preset: Optional[str] = typer.Option(None, help="model preset"),
+    clients: int = typer.Option(20, help="number of clients n"),
+    rounds: int = typer.Option(10, help="rounds R"),
+    strategy: Optional[list[str]] = typer.Option(None, help="methods to estimate (default: the paper's set)"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes)."""
+    from modfl.reporting.cost import estimate_methods
+    rows = estimate_methods(model, preset, clients, rounds, strategy)
+    if as_json:
+        sys.stdout.write(json.dumps(rows) + "\n")
+        return
+    t = Table(title=f"communication cost, n={clients}, R={rounds}")
+    for c in ("method", "strategy", "bytes", "GB", "exact", "formula", "note"):
+        t.add_column(c)
+    for r in rows:
+        b = str(r["bytes_low"]) if r["exact"] else f"{r['bytes_low']} .. {r['bytes_high']}"
+        g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
+        t.add_row(r["method"], r["strategy"], b, g, "yes" if r["exact"] else "bound", r["formula"], r["note"])
+    out.print(t)
+
+
+@app.command()
+def models(
+    name: Optional[str] = typer.Argument(None, help="model plugin (omit to list models)"),
+    preset: Optional[str] = typer.Option(None, help="preset"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """The partition table of a model: index, module, parameters, bytes (what --modules refers to)."""
+    from modfl.core import plugins
+    if name is None:
+        t = Table(title="models")
+        for c in ("name", "task", "presets", "description"):
+            t.add_column(c)
+        for n in plugins.names("models"):
+            try:
+                s = plugins.load("models", n)
+                t.add_row(n, s.task, ", ".join(s.presets), s.description)
+            except UserError as e:
+                t.add_row(n, "-", "-", f"[red]{e}[/]")
+        out.print(t)
+        return
+    spec = plugins.load("models", name)
+    preset = preset or spec.default_preset
+    if preset not in spec.presets:
+        raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
+    model = spec.factory(preset)
+    part = model.partition()
+    rows = part.sizes(model.state_dict())
+    total = {"parameters": sum(r["parameters"] for r in rows), "bytes": sum(r["bytes"] for r in rows)}
+    trainable = sum(p.numel() for p in model.parameters())
+    if as_json:
+        sys.stdout.write(json.dumps({"model": name, "preset": preset, "modules": rows, "total": total,
+                                     "trainable_parameters": trainable}) + "\n")
+        return
+    t = Table(title=f"{name} ({preset}): {trainable:,} trainable parameters")
+    for c in ("index", "module", "parameters", "bytes", "MB"):
+        t.add_column(c, justify="right" if c != "module" else "left")
+    for r in rows:
+        t.add_row(str(r["index"]), r["module"], f"{r['parameters']:,}", f"{r['bytes']:,}", f"{r['bytes'] / 1e6:.3f}")
+    t.add_row("", "total", f"{total['parameters']:,}", f"{total['bytes']:,}", f"{total['bytes'] / 1e6:.3f}")
+    out.print(t)
+    out.print("parameters/bytes count what travels: parameters and floating-point buffers (BatchNorm statistics); "
+              "integer buffers stay on each client.")
+
+
+@app.command(name="plugins")
+def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
+    """List plugins: group, name, distribution, version, and the load error of a broken one."""
+    from modfl.core import plugins
+    rows = plugins.inspect_all()
+    if as_json:
+        sys.stdout.write(json.dumps([{"group": r.group, "name": r.name, "distribution": r.distribution,
+                                      "version": r.version, "error": r.error, "description": r.description}
+                                     for r in rows]) + "\n")
+        return
+    t = Table(title="modfl plugins")
+    for c in ("group", "name", "distribution", "version", "status"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r.group, r.name, r.distribution, r.version,
+                  f"[red]error: {r.error}[/]" if r.error else r.description)
+    out.print(t)
+
+
+def _mount_optional() -> None:
+    """Sub-apps from other parts of modfl (data, eval) - mounted when present."""
+    import importlib
+    for mod, name, help_ in (("modfl.grasp.data_cli", "data", "GraspNet-format data: check a root, synthesise one"),
+                             ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation")):
+        try:
+            sub = importlib.import_module(mod).app
+        except ModuleNotFoundError as e:
+            if e.name and e.name.startswith(mod.rsplit(".", 1)[0]):
+                continue
+            raise
+        app.add_typer(sub, name=name, help=help_)
+
+
+def main() -> None:
+    _mount_optional()
+    try:
+        app(standalone_mode=False)
+    except UserError as e:
+        err.print(f"[red]error:[/] {e}", highlight=False, soft_wrap=True)
+        sys.exit(e.exit_code)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        err.print("aborted")
+        sys.exit(130)
+    except KeyboardInterrupt:
+        err.print("interrupted; resume with --resume RUN_DIR")
+        sys.exit(130)
+    except Exception as e:  # click usage errors carry their own exit code
+        import click
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Domain-agnostic FL machinery. Imports torch, numpy and safetensors only (never strategies, models or transports)."""

@@ -1,0 +1,148 @@
+"""Plugin specs and the entry-point registry (DESIGN §3).
+
+Every strategy, model, task and transport - built-in or third-party - is found through an entry point in one of the
+groups below and resolves to a small spec object, type-checked when loaded. Loading is lazy: listing names reads only
+package metadata; a plugin's module is imported when it is asked for. `MODFL_DISABLE_PLUGIN_AUTOLOAD=1` restricts the
+registry to modfl's own distribution (third-party plugins are not even listed).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any, Callable
+
+from modfl.core.params import Param
+from modfl.errors import PluginError
+
+GROUPS = {
+    "strategies": "modfl.strategies",
+    "models": "modfl.models",
+    "tasks": "modfl.tasks",
+    "transports": "modfl.transports",
+}
+BUILTIN_DIST = "modfl"
+
+
+@dataclass(frozen=True)
+class StrategySpec:
+    name: str
+    description: str
+    factory: Callable[..., Any]                 # factory(**params) -> Strategy
+    params: tuple[Param, ...] = ()
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str
+    description: str
+    factory: Callable[..., Any]                 # factory(preset, **knobs) -> nn.Module with partition()/training_loss()/predict()
+    task: str                                   # name of the task plugin it serves
+    presets: tuple[str, ...] = ("default",)
+    default_preset: str = "default"
+    params: tuple[Param, ...] = ()
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    description: str
+    factory: Callable[..., Any]                 # factory(preset, num_clients, seed, **knobs) -> Task
+    params: tuple[Param, ...] = ()
+
+
+@dataclass(frozen=True)
+class TransportSpec:
+    name: str
+    description: str
+    factory: Callable[..., Any]
+    params: tuple[Param, ...] = ()
+
+
+SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec}
+
+
+@dataclass
+class PluginInfo:
+    group: str
+    name: str
+    value: str
+    distribution: str
+    version: str
+    error: str | None = None
+    description: str = ""
+    entry_point: Any = field(default=None, repr=False)
+
+
+def _autoload_disabled() -> bool:
+    return os.environ.get("MODFL_DISABLE_PLUGIN_AUTOLOAD", "").strip() not in ("", "0", "false", "no")
+
+
+def discover(kind: str) -> dict[str, PluginInfo]:
+    """Entry points of one group, by name, without importing anything. Built-ins win name clashes."""
+    group = GROUPS[kind]
+    found: dict[str, PluginInfo] = {}
+    for ep in metadata.entry_points(group=group):
+        dist = ep.dist.name if ep.dist is not None else "?"
+        version = ep.dist.version if ep.dist is not None else "?"
+        if _autoload_disabled() and dist != BUILTIN_DIST:
+            continue
+        info = PluginInfo(kind, ep.name, ep.value, dist, version, entry_point=ep)
+        prev = found.get(ep.name)
+        if prev is not None:
+            if prev.distribution == BUILTIN_DIST:
+                continue
+            if dist != BUILTIN_DIST:
+                info.error = f"name clash with {prev.distribution}"
+        found[ep.name] = info
+    return dict(sorted(found.items()))
+
+
+def names(kind: str) -> list[str]:
+    return list(discover(kind))
+
+
+_cache: dict[tuple[str, str], Any] = {}
+
+
+def load(kind: str, name: str):
+    """The spec object of plugin `name` in group `kind`; PluginError (one line) if unknown or broken."""
+    key = (kind, name)
+    if key in _cache:
+        return _cache[key]
+    plugins = discover(kind)
+    singular = kind[:-1] if kind != "strategies" else "strategy"
+    if name not in plugins:
+        known = ", ".join(plugins) or "(none installed)"
+        raise PluginError(f"unknown {singular} {name!r}; known {kind}: {known}")
+    info = plugins[name]
+    try:
+        obj = info.entry_point.load()
+    except Exception as e:  # a broken third-party plugin must not take the CLI down
+        raise PluginError(f"{singular} plugin {name!r} ({info.distribution}) failed to load: "
+                          f"{type(e).__name__}: {e}") from None
+    want = SPEC_TYPES[kind]
+    if not isinstance(obj, want):
+        raise PluginError(f"{singular} plugin {name!r} ({info.distribution}): entry point {info.value} resolves to "
+                          f"{type(obj).__name__}, expected a modfl.core.plugins.{want.__name__}")
+    if obj.name != name:
+        raise PluginError(f"{singular} plugin {name!r} ({info.distribution}): its spec is named {obj.name!r}; "
+                          f"the entry point name and spec name must agree")
+    _cache[key] = obj
+    return obj
+
+
+def inspect_all() -> list[PluginInfo]:
+    """Every plugin of every group, each loaded so its error (if any) can be reported."""
+    rows = []
+    for kind in GROUPS:
+        for name, info in discover(kind).items():
+            if info.error is None:
+                try:
+                    spec = load(kind, name)
+                    info.description = spec.description
+                except PluginError as e:
+                    info.error = str(e).split(": ", 1)[-1] if "failed to load" in str(e) else str(e)
+            rows.append(info)
+    return rows

@@ -1,0 +1,136 @@
+"""The Strategy / Phase contract (DESIGN §3).
+
+A Strategy is pure server-side logic: given what happened, it says what the next phase is. It does no I/O, no training
+and no transport, so the same object drives the in-memory loop, the file drop and Flower, and can be unit-tested with
+tensors alone.
+
+Round r runs phases until `end_phase` returns None:
+
+    phase = strategy.begin_round(r)
+    while phase is not None:
+        <server sends phase.download to the participants; they train phase.train for phase.local_epochs and upload
+         their update for phase.upload; the server aggregates in client-id order and, if phase.apply, adds the weighted
+         mean update to the global model; then it sends phase.broadcast_after of the new global model>
+        phase = strategy.end_phase(r, phase, result)
+
+Selections are module names of the model's partition. A strategy that works at a finer granularity (FedLAMA's
+per-tensor "layers") may give explicit key tuples in the `*_keys` fields, which then override the module selection
+for that direction; bytes are still attributed to the keys' modules in the ledger.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+from modfl.core.partition import ModulePartition
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    train: tuple[str, ...]
+    upload: tuple[str, ...]
+    download: tuple[str, ...] = ()
+    local_epochs: int = 1
+    clients: tuple[int, ...] | None = None      # None = every client
+    similarity: bool = False                    # compute S_m over the uploaded modules
+    broadcast_after: tuple[str, ...] = ()
+    apply: bool = True                          # add the aggregated update to the global model
+    weighting: str = "samples"                  # "samples" (k_c = |D_c|/sum) or "uniform"
+    download_keys: tuple[str, ...] | None = None
+    upload_keys: tuple[str, ...] | None = None
+    broadcast_keys: tuple[str, ...] | None = None
+    train_keys: tuple[str, ...] | None = None
+
+
+@dataclass
+class PhaseResult:
+    """What the server learned from one phase (handed to `Strategy.end_phase`)."""
+    round: int
+    phase: Phase
+    participants: tuple[int, ...]
+    weights: dict[int, float]                       # normalised k_c over participants
+    similarity: dict[str, float]                    # S_m (empty if not requested)
+    update: Mapping[str, Any]                       # aggregated update per key (torch tensors)
+    key_sq_norm_weighted: dict[str, float] = field(default_factory=dict)
+    key_sq_norm_mean: dict[str, float] = field(default_factory=dict)
+    bytes_up: int = 0
+    bytes_down: int = 0
+    client_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StrategyContext:
+    """Facts a strategy may use: the partition and sizes, the federation size, the run length."""
+    partition: ModulePartition
+    module_bytes: Mapping[str, int]                 # travelling bytes per module
+    key_bytes: Mapping[str, int]                    # travelling bytes per key
+    key_module: Mapping[str, str]                   # travelling key -> module
+    num_clients: int
+    client_samples: Mapping[int, int]
+    rounds: int
+    local_epochs: int
+    seed: int
+
+    @property
+    def modules(self) -> tuple[str, ...]:
+        return self.partition.names
+
+    @property
+    def model_bytes(self) -> int:
+        return int(sum(self.module_bytes.values()))
+
+
+@dataclass(frozen=True)
+class CostEstimate:
+    """Communication cost known before running: exact, or bounded when the strategy adapts."""
+    low: int
+    high: int
+    exact: bool
+    formula: str
+    note: str = ""
+
+
+class Strategy(ABC):
+    """Base class for strategies. Subclasses implement begin_round/end_phase; state must be JSON-serialisable."""
+
+    #: iso-style strategies keep one model per client; evaluation then covers the clients' models.
+    evaluates_clients: bool = False
+
+    def __init__(self, **params: Any):
+        self.params = params
+        self.ctx: StrategyContext | None = None
+
+    def setup(self, ctx: StrategyContext) -> None:
+        """Called once before round 0 (and on resume before load_state_dict); validate params against the model here."""
+        self.ctx = ctx
+
+    @abstractmethod
+    def begin_round(self, r: int) -> Phase: ...
+
+    @abstractmethod
+    def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None: ...
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
+
+    def estimate_cost(self, ctx: StrategyContext) -> CostEstimate | None:
+        """The communication cost of a whole run before it starts; None when the strategy cannot say."""
+        return None
+
+    def label(self) -> str:
+        """Short method name as the paper writes it (t1, a2, m35, iso, ...)."""
+        return type(self).__name__.lower()
+
+
+def all_clients(ctx: StrategyContext) -> tuple[int, ...]:
+    return tuple(range(ctx.num_clients))
+
+
+def modules_bytes(ctx: StrategyContext, modules: Sequence[str]) -> int:
+    return int(sum(ctx.module_bytes[m] for m in modules))

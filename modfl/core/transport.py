@@ -1,0 +1,109 @@
+"""The Transport contract and the client-side runner.
+
+A transport moves tensors and metadata between the server loop and the clients; it never decides anything. The server
+calls `run_phase(work)` and iterates the replies, which a transport must yield in ascending client-id order (that is what
+lets the server stream them into the accumulator and stay bitwise independent of arrival order). After aggregation the
+server calls `broadcast(...)`.
+
+`ClientRunner` is the transport-independent client: it holds the client's local model state, applies what the server
+sent, trains the phase's modules and returns its update. The in-memory transport calls it directly; the file drop and
+Flower wrap it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import torch
+from torch import nn
+
+from modfl.core.partition import ModulePartition
+from modfl.core.seeding import derive_seed
+from modfl.core.statedict import clone_state, delta
+from modfl.core.trainer import local_update
+
+
+@dataclass(frozen=True)
+class PhaseWork:
+    """What the server asks of the participants in one phase."""
+    round: int
+    phase_index: int
+    phase_name: str
+    clients: tuple[int, ...]
+    download: Mapping[str, torch.Tensor]      # tensors sent to every participant before training
+    train_modules: tuple[str, ...]
+    train_keys: tuple[str, ...] | None
+    upload_keys: tuple[str, ...]
+    local_epochs: int
+
+
+@dataclass
+class Reply:
+    client_id: int
+    num_samples: int
+    update: dict[str, torch.Tensor]
+    seconds: float = 0.0
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+class Transport(ABC):
+    @abstractmethod
+    def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
+        """Deliver `work`, yield the replies in ascending client-id order."""
+
+    @abstractmethod
+    def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
+        """Send tensors of the updated global model to clients (they overwrite their local copies)."""
+
+    def client_states(self) -> dict[int, dict[str, torch.Tensor]] | None:
+        """Clients' local states, when the transport can see them (in-process); used for checkpoints and iso eval."""
+        return None
+
+    def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
+        pass
+
+
+class ClientRunner:
+    """One client: local state + data + ClientUpdate."""
+
+    def __init__(self, client_id: int, samples: Sequence[Any], collate: Callable, batch_size: int,
+                 model: nn.Module, partition: ModulePartition, initial_state: Mapping[str, torch.Tensor],
+                 run_seed: int, lr: float = 1e-3, device: str = "cpu"):
+        self.client_id = client_id
+        self.samples = samples
+        self.collate = collate
+        self.batch_size = batch_size
+        self.model = model            # shared scratch module: its weights are loaded from `state` before each phase
+        self.partition = partition
+        self.state = clone_state(initial_state)
+        self.run_seed = run_seed
+        self.lr = lr
+        self.device = device
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.samples)
+
+    def receive(self, tensors: Mapping[str, torch.Tensor]) -> None:
+        for k, v in tensors.items():
+            self.state[k].copy_(v)
+
+    def work(self, w: PhaseWork) -> Reply:
+        self.receive(w.download)
+        before = {k: self.state[k].clone() for k in w.upload_keys}
+        self.model.load_state_dict(self.state, strict=True)
+        seed = derive_seed(self.run_seed, "client-update", w.round, w.phase_index, self.client_id)
+        stats = local_update(self.model, self.partition, self.samples, self.collate, w.train_modules,
+                             w.local_epochs, self.batch_size, seed, lr=self.lr, device=self.device,
+                             train_keys=w.train_keys)
+        after = {k: v.detach().to("cpu") for k, v in self.model.state_dict().items()}
+        # the client keeps everything it trained (and its own integer buffers) as its local state
+        for k, v in after.items():
+            self.state[k].copy_(v)
+        upd = delta(after, before, w.upload_keys)
+        m = dict(stats.metrics)
+        m["loss"] = stats.mean_loss
+        m["steps"] = stats.steps
+        return Reply(self.client_id, self.num_samples, upd, stats.seconds, m)

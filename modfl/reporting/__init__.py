@@ -1,0 +1,1 @@
+"""Reporting: progress display, plots, cost tables (above core; may use rich and matplotlib)."""

@@ -1,0 +1,61 @@
+"""adaptive: the paper's method. Each round, phase 2 trains the zeta modules with the highest S_m^r from phase 1.
+
+Ties are broken by module order (the earlier module wins), so the selection is deterministic. `a2`, `a3` = zeta 2, 3.
+The cost cannot be known exactly in advance (M~ changes per round); `estimate_cost` bounds it by the smallest and the
+largest zeta-subset.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+from typing import Mapping
+
+from modfl.core.params import Param
+from modfl.core.plugins import StrategySpec
+from modfl.core.strategy import CostEstimate, StrategyContext, modules_bytes
+from modfl.errors import ConfigError
+from modfl.strategies.twophase import TwoPhase, two_phase_cost
+
+
+def top_zeta(similarity: Mapping[str, float], order: tuple[str, ...], zeta: int) -> tuple[str, ...]:
+    """The zeta modules with the highest similarity; ties go to the earlier module; result in partition order."""
+    ranked = sorted(order, key=lambda m: (-similarity[m], order.index(m)))
+    chosen = set(ranked[:zeta])
+    return tuple(m for m in order if m in chosen)
+
+
+class Adaptive(TwoPhase):
+    def __init__(self, zeta: int = 2, tau1: int | None = None, tau2: int | None = None):
+        super().__init__(tau1=tau1, tau2=tau2, zeta=zeta)
+        self.zeta = zeta
+
+    def setup(self, ctx: StrategyContext) -> None:
+        super().setup(ctx)
+        n = len(ctx.modules)
+        if not 1 <= self.zeta <= n:
+            raise ConfigError(f"--zeta {self.zeta} is out of range: this model has {n} modules, so zeta must be in 1..{n}")
+
+    def select(self, r: int, similarity: Mapping[str, float]) -> tuple[str, ...]:
+        return top_zeta(similarity, self.ctx.modules, self.zeta)
+
+    def label(self) -> str:
+        return f"a{self.zeta}"
+
+    def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
+        sizes = [modules_bytes(ctx, c) for c in combinations(ctx.modules, min(self.zeta, len(ctx.modules)))]
+        lo, hi = two_phase_cost(ctx, min(sizes)), two_phase_cost(ctx, max(sizes))
+        return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
+                            note="M~ is chosen each round from S_m, so the cost lies between the smallest and the "
+                                 "largest zeta-module subset")
+
+
+PLUGIN = StrategySpec(
+    name="adaptive",
+    description="two-phase module-wise FL, phase 2 on the top-zeta modules by cosine similarity (the paper's a2, a3)",
+    factory=Adaptive,
+    params=(
+        Param("zeta", int, 2, "number of slow-converging modules trained in phase 2"),
+        Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
+        Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
+    ),
+)

@@ -1,0 +1,52 @@
+"""FedAvg (McMahan et al.): every round, all clients train the full model for tau local epochs.
+
+    w^{r+1} = w^r + sum_c k_c dw_c^{r+1},   k_c = |D_c| / sum_j |D_j|
+
+Bytes: w^0 goes down once (n|w|); each round every client uploads dw_c (n|w|) and receives w^{r+1} (n|w|):
+C = n|w|(2R + 1). The paper's t1 and t2 are tau = 1 and 2. S_m is computed too (the paper's module analysis runs on FedAvg).
+"""
+
+from __future__ import annotations
+
+from modfl.core.params import Param
+from modfl.core.plugins import StrategySpec
+from modfl.core.strategy import CostEstimate, Phase, PhaseResult, Strategy, StrategyContext
+
+
+class FedAvg(Strategy):
+    def __init__(self, tau: int | None = None, similarity: bool = True):
+        super().__init__(tau=tau, similarity=similarity)
+        self.tau = tau
+        self.similarity = similarity
+
+    def setup(self, ctx: StrategyContext) -> None:
+        super().setup(ctx)
+        if self.tau is None:
+            self.tau = ctx.local_epochs
+
+    def begin_round(self, r: int) -> Phase:
+        mods = self.ctx.modules
+        return Phase("full", train=mods, upload=mods, download=mods if r == 0 else (), local_epochs=self.tau,
+                     similarity=self.similarity, broadcast_after=mods)
+
+    def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None:
+        return None
+
+    def label(self) -> str:
+        return f"t{self.tau}"
+
+    def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
+        n, w, R = ctx.num_clients, ctx.model_bytes, ctx.rounds
+        c = n * w * (2 * R + 1)
+        return CostEstimate(c, c, True, "n|w|(2R+1)")
+
+
+PLUGIN = StrategySpec(
+    name="fedavg",
+    description="FedAvg: full model every round, tau local epochs (the paper's t1, t2)",
+    factory=FedAvg,
+    params=(
+        Param("tau", int, None, "local epochs per round (default: --local-epochs)", min=1, nullable=True),
+        Param("similarity", bool, True, "compute module-wise similarity S_m each round (analysis)"),
+    ),
+)

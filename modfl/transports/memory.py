@@ -1,0 +1,44 @@
+"""In-memory transport: every client lives in this process and trains in turn, in client-id order.
+
+Replies are produced one at a time and handed to the server immediately, so the server's accumulator streams them and
+memory stays at the clients' local states plus a constant number of model-sized buffers.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, Mapping, Sequence
+
+import torch
+
+from modfl.core.plugins import TransportSpec
+from modfl.core.transport import ClientRunner, PhaseWork, Reply, Transport
+
+
+class MemoryTransport(Transport):
+    def __init__(self, runners: Sequence[ClientRunner], on_client=None):
+        self.runners = {r.client_id: r for r in runners}
+        self.on_client = on_client     # progress callback(client_id)
+
+    def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
+        for cid in sorted(work.clients):
+            if self.on_client:
+                self.on_client(cid)
+            yield self.runners[cid].work(work)
+
+    def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
+        for cid in clients:
+            self.runners[cid].receive(tensors)
+
+    def client_states(self):
+        return {cid: r.state for cid, r in self.runners.items()}
+
+    def load_client_states(self, states) -> None:
+        for cid, st in states.items():
+            self.runners[cid].receive(st)
+
+
+PLUGIN = TransportSpec(
+    name="memory",
+    description="in-process clients, trained one after another (the default engine)",
+    factory=MemoryTransport,
+)
