@@ -64,7 +64,7 @@ def find_contacts(scene, centers: np.ndarray, axes: np.ndarray, widths: np.ndarr
     normals = hit["primitive_normals"].numpy().astype(np.float64).reshape(g, 2, 3)
     jaw_found = np.isfinite(t_hit) & (t_hit <= widths[:, None])
     found = jaw_found.all(axis=1) & (widths > 0)
-    points = origins + t_hit[..., None] * directions
+    points = origins + np.where(jaw_found, t_hit, 0.0)[..., None] * directions
     points = np.where(found[:, None, None], points, np.nan)
     normals = np.where(found[:, None, None], normals, np.nan)
     return Contacts(found=found, points=points, normals=normals)

@@ -1,0 +1,182 @@
+"""GraspNet AP of one frame: graspnetAPI's ``eval_grasp`` + per-frame precision, array in, array out.
+
+Steps (graspnetAPI order):
+1. widths clipped to [0, max_width] (negative widths become 0, as graspnetAPI does);
+2. grasp NMS (3 cm, 30°);
+3. each grasp goes to the object owning the nearest posed model point;
+4. per object the ``per_object`` (10) best, then only those scoring at least the ``top_k``-th best of
+   that union (ties may keep a few more; only the first ``top_k`` are ranked);
+5. collision/empty check with the gripper against all posed model points plus the table, cropped to
+   the grasp's object bounding box ± 5 cm (``table="points"``: graspnetAPI's point grid;
+   ``"plane"``: the analytic table plane; ``"none"``);
+6. min-friction score by force closure on the object's mesh for the grasps that pass; −1 otherwise;
+7. grasps ranked by confidence; P@k(μ) = #{i ≤ min(k, n): 0 < s_i ≤ μ} / k for k = 1..top_k.
+
+AP values are percentages (as in papers): AP = 100 · mean(precision), AP_μ = 100 · mean over k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from modfl.errors import UserError
+from modfl.grasp.eval.scene import SceneGeometry
+from modfl.grasp.forceclosure import FRICTION_COEFS, grasp_min_friction
+from modfl.grasp.geometry import COL_SCORE, COL_WIDTH, split_grasp_array, validate_grasp_array
+from modfl.grasp.gripper import GRASPNET_GRIPPER, GripperModel, check_plane, check_points
+from modfl.grasp.nms import grasp_nms
+
+TABLE_MODES = ("points", "plane", "none")
+CROP_MARGIN = 0.05
+
+
+@dataclass
+class FrameResult:
+    """Outcome of one frame; ``precision`` is (top_k, 6) over μ = 0.2 … 1.2."""
+
+    precision: np.ndarray
+    grasps: np.ndarray = field(repr=False)  # (n, 17) the ranked, evaluated grasps
+    min_friction: np.ndarray = field(repr=False)  # (n,) score per evaluated grasp, −1 = failed
+    collision: np.ndarray = field(repr=False)  # (n,) collided with the scene (fingers / bottom)
+    empty: np.ndarray = field(repr=False)  # (n,) fewer than empty_thresh points between the fingers
+    object_index: np.ndarray = field(repr=False)  # (n,) index into scene.objects
+    num_input: int = 0
+    num_after_nms: int = 0
+
+    @property
+    def ap(self) -> float:
+        return 100.0 * float(self.precision.mean())
+
+    @property
+    def ap_mu(self) -> np.ndarray:
+        return 100.0 * self.precision.mean(axis=0)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {
+            "input": self.num_input,
+            "after_nms": self.num_after_nms,
+            "evaluated": int(len(self.min_friction)),
+            "collision": int(self.collision.sum()),
+            "empty": int(self.empty.sum()),
+            "success_1.2": int((self.min_friction > 0).sum()),
+        }
+
+
+def precision_at_k(min_friction: np.ndarray, top_k: int, coefs: np.ndarray = FRICTION_COEFS) -> np.ndarray:
+    """(top_k, len(coefs)) precision of confidence-ranked grasps; the denominator is k even if fewer exist."""
+    s = np.asarray(min_friction, dtype=np.float64)[:top_k]
+    success = (s[:, None] > 0) & (s[:, None] <= np.asarray(coefs)[None, :])
+    hits = np.cumsum(success, axis=0)
+    k = np.arange(1, top_k + 1)
+    if len(s) == 0:
+        return np.zeros((top_k, len(coefs)))
+    # for k beyond the list the count stays at its total
+    counted = hits[np.minimum(k, len(s)) - 1]
+    return counted / k[:, None]
+
+
+def assign_objects(translations: np.ndarray, posed_points: list[np.ndarray]) -> np.ndarray:
+    """Index of the object owning each grasp's nearest model point."""
+    owner = np.concatenate([np.full(len(p), i) for i, p in enumerate(posed_points)])
+    _, nearest = cKDTree(np.concatenate(posed_points)).query(translations)
+    return owner[nearest]
+
+
+def select_top(scores: np.ndarray, object_index: np.ndarray, num_objects: int, top_k: int, per_object: int) -> np.ndarray:
+    """Row indices kept by graspnetAPI's rule (rows are already in descending score)."""
+    per_obj = [np.flatnonzero(object_index == i)[:per_object] for i in range(num_objects)]
+    union = np.concatenate(per_obj)
+    if len(union) == 0:
+        return union
+    ranked = np.sort(scores[union])[::-1]
+    threshold = ranked[min(top_k, len(ranked)) - 1]
+    return np.concatenate([rows[scores[rows] >= threshold] for rows in per_obj])
+
+
+def evaluate_frame(
+    grasps: np.ndarray,
+    scene: SceneGeometry,
+    top_k: int = 50,
+    *,
+    per_object: int = 10,
+    table: str = "points",
+    max_width: float = 0.1,
+    gripper: GripperModel = GRASPNET_GRIPPER,
+    coefs: np.ndarray = FRICTION_COEFS,
+    source: str | None = None,
+) -> FrameResult:
+    """Score (N, 17) camera-frame grasps on one frame (see the module docstring for the steps)."""
+    if top_k < 1:
+        raise UserError(f"top_k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
+    if table not in TABLE_MODES:
+        raise UserError(f"table mode {table!r} is unknown; use one of {', '.join(TABLE_MODES)}")
+    if len(scene.objects) == 0:
+        raise UserError(f"{scene.name}: the frame has no objects to evaluate against")
+    g = validate_grasp_array(grasps, source or scene.name).copy()
+    num_input = len(g)
+    g[:, COL_WIDTH] = np.clip(g[:, COL_WIDTH], 0.0, max_width)
+
+    g = g[grasp_nms(g)]
+    num_after_nms = len(g)
+    empty_result = FrameResult(
+        precision=np.zeros((top_k, len(coefs))),
+        grasps=g[:0],
+        min_friction=np.zeros(0),
+        collision=np.zeros(0, bool),
+        empty=np.zeros(0, bool),
+        object_index=np.zeros(0, np.int64),
+        num_input=num_input,
+        num_after_nms=num_after_nms,
+    )
+    if num_after_nms == 0:
+        return empty_result
+
+    posed = scene.posed_points()
+    f = split_grasp_array(g)
+    owner = assign_objects(f.translation, posed)
+    rows = select_top(g[:, COL_SCORE], owner, len(posed), top_k, per_object)
+    g, owner = g[rows], owner[rows]
+    f = split_grasp_array(g)
+
+    cloud = list(posed)
+    if table == "points" and scene.table_points is not None:
+        cloud.append(scene.table_points)
+    cloud = np.concatenate(cloud)
+    collision = np.zeros(len(g), bool)
+    empty = np.zeros(len(g), bool)
+    min_friction = np.full(len(g), -1.0)
+    for i in np.unique(owner):
+        sel = np.flatnonzero(owner == i)
+        lo, hi = posed[i].min(axis=0) - CROP_MARGIN, posed[i].max(axis=0) + CROP_MARGIN
+        crop = cloud[np.all((cloud > lo) & (cloud < hi), axis=1)]
+        check = check_points(crop, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper)
+        collision[sel] = check.collision
+        empty[sel] = check.empty
+        if table == "plane" and scene.table_plane is not None:
+            collision[sel] |= check_plane(
+                scene.table_plane, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper
+            )
+        ok = sel[~(collision[sel] | empty[sel])]
+        if len(ok):
+            pose = scene.poses[i]
+            rot_obj = np.einsum("ji,gjk->gik", pose[:3, :3], f.rotation[ok])
+            trans_obj = (f.translation[ok] - pose[:3, 3]) @ pose[:3, :3]
+            min_friction[ok], _, _ = grasp_min_friction(
+                scene.objects[i].raycaster, rot_obj, trans_obj, f.width[ok], f.depth[ok], coefs
+            )
+
+    rank = np.argsort(-g[:, COL_SCORE], kind="stable")
+    return FrameResult(
+        precision=precision_at_k(min_friction[rank], top_k, coefs),
+        grasps=g[rank],
+        min_friction=min_friction[rank],
+        collision=collision[rank],
+        empty=empty[rank],
+        object_index=owner[rank],
+        num_input=num_input,
+        num_after_nms=num_after_nms,
+    )
