@@ -144,7 +144,11 @@ def evaluate_frame(
 
     cloud = list(posed)
     if table == "points" and scene.table_points is not None:
-        cloud.append(scene.table_points)
+        # one pass over the ~94k table points keeps only those that can fall in some object's crop box
+        models = np.concatenate(posed)
+        lo, hi = models.min(axis=0) - CROP_MARGIN, models.max(axis=0) + CROP_MARGIN
+        tp = scene.table_points
+        cloud.append(tp[np.all((tp > lo) & (tp < hi), axis=1)])
     cloud = np.concatenate(cloud)
     collision = np.zeros(len(g), bool)
     empty = np.zeros(len(g), bool)

@@ -101,6 +101,16 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, spacing: float, 
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
 
 
+def _ply_has_faces(path: Path) -> bool:
+    with open(path, "rb") as f:
+        header = f.read(4096).split(b"end_header")[0]
+    for line in header.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"face":
+            return int(parts[2]) > 0
+    return False
+
+
 def load_object_model(root: Path, obj_id: int, voxel: float = VOXEL_SIZE) -> ObjectModel:
     """Read ``models/%03d`` into an :class:`ObjectModel`."""
     import open3d as o3d
@@ -109,12 +119,13 @@ def load_object_model(root: Path, obj_id: int, voxel: float = VOXEL_SIZE) -> Obj
     ply = folder / "nontextured.ply"
     if not ply.is_file():
         raise DataError(f"{ply}: object model missing; the evaluator needs models/{obj_id:03d}/nontextured.ply")
-    mesh = o3d.io.read_triangle_mesh(str(ply))
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    triangles = np.asarray(mesh.triangles, dtype=np.int64)
-    if len(vertices) == 0:
-        cloud = o3d.io.read_point_cloud(str(ply))
-        vertices = np.asarray(cloud.points, dtype=np.float64)
+    if _ply_has_faces(ply):
+        mesh = o3d.io.read_triangle_mesh(str(ply))
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        triangles = np.asarray(mesh.triangles, dtype=np.int64)
+    else:  # a points-only PLY (GraspNet's and the synthetic root's): read it as a cloud, quietly
+        vertices = np.asarray(o3d.io.read_point_cloud(str(ply)).points, dtype=np.float64)
+        triangles = np.zeros((0, 3), dtype=np.int64)
     if len(vertices) == 0:
         raise DataError(f"{ply}: no vertices; write the object's mesh (metres, object frame) there")
     surf_v, surf_t = vertices, triangles
