@@ -16,7 +16,7 @@ from rich.table import Table
 
 from modfl.errors import ConfigError, UserError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="modfl: module-wise federated learning for multi-module robot models.")
 out = Console()
 err = Console(stderr=True)
@@ -245,12 +245,10 @@ def main() -> None:
     except KeyboardInterrupt:
         err.print("interrupted; resume with --resume RUN_DIR")
         sys.exit(130)
-    except Exception as e:  # click usage errors carry their own exit code
-        import click
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            sys.exit(2)
-        raise
+    except typer.TyperException as e:  # usage errors (bad option value, missing argument): one line, exit 2
+        msg = e.format_message() if hasattr(e, "format_message") else str(e)
+        err.print(f"[red]error:[/] {' '.join(msg.split())}", highlight=False, soft_wrap=True)
+        sys.exit(getattr(e, "exit_code", 2) or 2)
 
 
 if __name__ == "__main__":
