@@ -87,7 +87,7 @@ def test_rejects_out_of_order_bad_shapes_and_nonfinite():
         acc.add(1, 1, {"w": torch.zeros(2)})
     with pytest.raises(UpdateRejected, match="shape"):
         acc.add(4, 1, {"w": torch.zeros(3)})
-    with pytest.raises(UpdateRejected, match="NaN"):
+    with pytest.raises(UpdateRejected, match="NaN/Inf"):
         acc.add(5, 1, {"w": torch.tensor([float("nan"), 0.0])})
     with pytest.raises(UpdateRejected, match="missing"):
         acc.add(6, 1, {})

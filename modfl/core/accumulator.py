@@ -87,12 +87,19 @@ class UpdateAccumulator:
             raise RuntimeError(f"updates must arrive in ascending client id order (got {client_id} after {self._last_id})")
         self._check(client_id, num_samples, update)
         a = float(num_samples) if self.weighting == "samples" else 1.0
+        # one pass per tensor gives its norm, which doubles as the finiteness check (a NaN/Inf anywhere, or a
+        # magnitude so large that the squares overflow, makes the norm non-finite)
+        sq: dict[str, float] = {}
+        for k in self.keys:
+            nk = float(torch.linalg.vector_norm(update[k]))
+            if not math.isfinite(nk):
+                raise UpdateRejected(f"client {client_id}: tensor {k} contains NaN/Inf or values too large to average")
+            sq[k] = nk * nk
         for mod, ks in self.modules.items():
-            sq = [float(torch.linalg.vector_norm(update[k], dtype=torch.float64)) ** 2 for k in ks]
-            for k, s in zip(ks, sq):
-                self._sqw[k] += a * s
-                self._sq[k] += s
-            norm = math.sqrt(sum(sq))
+            for k in ks:
+                self._sqw[k] += a * sq[k]
+                self._sq[k] += sq[k]
+            norm = math.sqrt(sum(sq[k] for k in ks))
             inv = 1.0 / norm if norm > 0 else 0.0
             for k in ks:
                 d = update[k]
@@ -116,8 +123,6 @@ class UpdateAccumulator:
                 raise UpdateRejected(f"client {cid}: tensor {k} has shape {tuple(t.shape)}, expected {self._shape[k]}")
             if t.dtype != self._dtype[k]:
                 raise UpdateRejected(f"client {cid}: tensor {k} has dtype {t.dtype}, expected {self._dtype[k]}")
-            if not bool(torch.isfinite(t).all()):
-                raise UpdateRejected(f"client {cid}: tensor {k} contains NaN or Inf")
 
     def finalize(self) -> AggregateResult:
         if not self._weights:
@@ -132,10 +137,8 @@ class UpdateAccumulator:
         sim: dict[str, float] = {}
         if self.similarity:
             for mod, ks in self.modules.items():
-                dot = sum(float(torch.dot(self._acc[k].reshape(-1).double(), self._unit[k].reshape(-1).double()))
-                          for k in ks)
-                gnorm = math.sqrt(sum(float(torch.linalg.vector_norm(self._acc[k], dtype=torch.float64)) ** 2
-                                      for k in ks))
+                dot = sum(_dot64(self._acc[k], self._unit[k]) for k in ks)
+                gnorm = math.sqrt(sum(_dot64(self._acc[k], self._acc[k]) for k in ks))
                 sim[mod] = dot / (n * gnorm) if gnorm > 0 else 0.0
             self._unit = {}                    # release the second buffer as soon as S_m is known
         weights = {c: w / total for c, w in self._weights.items()}
@@ -144,6 +147,12 @@ class UpdateAccumulator:
             key_sq_norm_weighted={k: v / total for k, v in self._sqw.items()},
             key_sq_norm_mean={k: v / n for k, v in self._sq.items()},
         )
+
+
+def _dot64(a: torch.Tensor, b: torch.Tensor, chunk: int = 1 << 18) -> float:
+    """a . b accumulated in float64, in cache-sized chunks (no model-sized temporary)."""
+    a, b = a.reshape(-1), b.reshape(-1)
+    return float(sum(torch.dot(a[i:i + chunk].double(), b[i:i + chunk].double()) for i in range(0, a.numel(), chunk)))
 
 
 def similarity_by_definition(updates: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float],

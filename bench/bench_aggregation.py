@@ -1,0 +1,93 @@
+"""Aggregation throughput: 20 client updates of 3,191,658 float32 parameters (EconomicGrasp `paper` preset size) with
+module-wise similarity S_m, against a plain numpy sum of the same bytes (the memory-bandwidth proxy) and, when flwr is
+installed, Flower's `aggregate_arrayrecords` (weighted mean only, no similarity).
+
+    .venv/bin/python bench/bench_aggregation.py [--clients 20] [--repeats 5]
+
+Prints seconds per aggregation (best of repeats) and the ratios; higher ratio = faster than the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from modfl.core.accumulator import UpdateAccumulator
+
+# the paper preset's module sizes: official head sizes, backbone = 3,191,658 - heads
+SIZES = {"backbone": 3_191_658 - 1_539 - 416_556 - 601_142 - 84_185, "graspable": 1_539, "view": 416_556,
+         "cy_group": 601_142, "grasp_head": 84_185}
+
+
+def best(fn, repeats):
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--clients", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    g = torch.Generator().manual_seed(0)
+    updates = [{m: torch.randn(n, generator=g) for m, n in SIZES.items()} for _ in range(a.clients)]
+    total = sum(SIZES.values())
+    assert total == 3_191_658
+    template = updates[0]
+    modules = {m: [m] for m in SIZES}
+    samples = [10 + c for c in range(a.clients)]
+
+    def modfl_agg():
+        acc = UpdateAccumulator(modules, template, similarity=True)
+        for c, u in enumerate(updates):
+            acc.add(c, samples[c], u)
+        return acc.finalize()
+
+    def modfl_mean_only():
+        acc = UpdateAccumulator(modules, template, similarity=False)
+        for c, u in enumerate(updates):
+            acc.add(c, samples[c], u)
+        return acc.finalize()
+
+    flat_np = [np.concatenate([u[m].numpy() for m in SIZES]) for u in updates]
+
+    def numpy_sum():
+        acc = np.zeros(total, dtype=np.float32)
+        for x in flat_np:
+            np.add(acc, x, out=acc)
+        return acc
+
+    t_np = best(numpy_sum, a.repeats)
+    t_sim = best(modfl_agg, a.repeats)
+    t_mean = best(modfl_mean_only, a.repeats)
+    gb = a.clients * total * 4 / 1e9
+    print(f"clients={a.clients} params={total:,} bytes/agg={gb:.3f} GB  torch threads={torch.get_num_threads()}")
+    print(f"numpy sum (baseline)          {t_np * 1e3:8.1f} ms  {gb / t_np:6.2f} GB/s")
+    print(f"modfl mean + S_m              {t_sim * 1e3:8.1f} ms  {gb / t_sim:6.2f} GB/s  ratio vs numpy {t_np / t_sim:.2f}x")
+    print(f"modfl mean only               {t_mean * 1e3:8.1f} ms  {gb / t_mean:6.2f} GB/s  ratio vs numpy {t_np / t_mean:.2f}x")
+    try:
+        from flwr.app import Array, ArrayRecord, RecordDict
+        from flwr.serverapp.strategy.strategy_utils import aggregate_arrayrecords
+    except Exception as e:  # flwr is optional: pip install 'modfl[flower]'
+        print(f"flwr not available ({type(e).__name__}); skipping the Flower comparison")
+        return
+    records = []
+    for c, u in enumerate(updates):
+        rd = RecordDict({"arrays": ArrayRecord({m: Array(u[m].numpy()) for m in SIZES}),
+                         "metrics": __import__("flwr.app", fromlist=["MetricRecord"]).MetricRecord(
+                             {"num-examples": samples[c]})})
+        records.append(rd)
+    t_fl = best(lambda: aggregate_arrayrecords(records, "num-examples"), a.repeats)
+    print(f"flwr aggregate_arrayrecords   {t_fl * 1e3:8.1f} ms  {gb / t_fl:6.2f} GB/s  "
+          f"modfl (with S_m) speed-up vs flwr {t_fl / t_sim:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
