@@ -13,6 +13,7 @@ re-run. Layout:
 from __future__ import annotations
 
 import datetime as _dt
+import inspect
 import json
 import shutil
 from pathlib import Path
@@ -131,9 +132,11 @@ class Assembled:
             raise ConfigError(f"--device {device!r} is not a torch device (try cpu or cuda)") from None
         seed = run["seed"]
         torch.manual_seed(seed)
-        self.task = tspec.factory(num_clients=run["clients"], seed=seed, **_knobs(config["task"]))
-        torch.manual_seed(seed)
         self.model = mspec.factory(config["model"]["preset"], **_knobs(config["model"])).to(device)
+        task_kwargs = _knobs(config["task"])
+        if mspec.task_hints is not None and "hints" in inspect.signature(tspec.factory).parameters:
+            task_kwargs["hints"] = mspec.task_hints(self.model)
+        self.task = tspec.factory(num_clients=run["clients"], seed=seed, **task_kwargs)
         self.partition = self.model.partition()
         self.partition.validate(self.model.state_dict().keys())
         global_state = {k: v.detach().to("cpu").clone() for k, v in self.model.state_dict().items()}

@@ -213,8 +213,8 @@ class Federation:
                 self.model.load_state_dict(states[cid])
                 self.model.eval()
                 with torch.no_grad():
-                    per_client.append({s: self.task.evaluate(self.model, s) for s in self.eval_splits})
-            for s in self.eval_splits:
+                    per_client.append(self.task.evaluate_splits(self.model, self.eval_splits))
+            for s in per_client[0]:
                 for key in per_client[0][s]:
                     vals = np.array([pc[s][key] for pc in per_client], dtype=float)
                     line[f"{s}/{key}"] = float(vals.mean())
@@ -223,8 +223,8 @@ class Federation:
             self.model.load_state_dict(self.global_state)
             self.model.eval()
             with torch.no_grad():
-                for s in self.eval_splits:
-                    for key, v in self.task.evaluate(self.model, s).items():
+                for s, metrics in self.task.evaluate_splits(self.model, self.eval_splits).items():
+                    for key, v in metrics.items():
                         line[f"{s}/{key}"] = float(v)
         self.state.last_eval = line
         self._log(line)

@@ -42,6 +42,9 @@ class ModelSpec:
     presets: tuple[str, ...] = ("default",)
     default_preset: str = "default"
     params: tuple[Param, ...] = ()
+    #: facts the task needs from the built model (e.g. EconomicGrasp's points per cloud), passed to the task factory
+    #: as `hints=` when the task factory accepts that argument
+    task_hints: Callable[[Any], dict] | None = None
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,10 @@ class Task(ABC):
     def evaluate(self, model: nn.Module, split: str) -> dict[str, float]:
         """Metrics of `model` on `split`; must include `primary_metric`."""
 
+    def evaluate_splits(self, model: nn.Module, splits: Sequence[str]) -> dict[str, dict[str, float]]:
+        """Metrics per split; a task may add aggregate entries (e.g. GPD's `overall`)."""
+        return {s: self.evaluate(model, s) for s in splits}
+
     def describe(self) -> dict[str, Any]:
         """What to record in the run config about the data (e.g. the client partition)."""
         return {}

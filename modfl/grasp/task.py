@@ -1,0 +1,172 @@
+"""The GPD task plugin (`gpd`): GraspNet-format data split into clients, and GraspNet AP evaluation.
+
+Data: a GraspNet-1Billion root (`--data-root`), or, by default, the embedded synthetic benchmark, generated once into
+the cache (`$MODFL_CACHE`, else `$XDG_CACHE_HOME/modfl`, else `~/.cache/modfl`) and reused. Train scenes are dealt to
+clients as n x k disjoint scenes (`--scenes-per-client`, IID or non-IID by object family, `--partition`); the
+assignment is written to the run directory (`data.json`). Evaluation scores the model's grasps on the seen, similar
+and novel test splits with the GraspNet AP procedure (`modfl.grasp.eval`) and reports AP, AP_0.8 and AP_0.4 in percent
+per split and their mean as `overall` (the paper's "Overall"), with `--top-k` grasps per frame (GraspNet: 50; the
+paper: 10).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from modfl.core.params import Param
+from modfl.core.plugins import TaskSpec
+from modfl.core.task import Task
+from modfl.errors import ConfigError
+from modfl.grasp.eval import SceneLoader, evaluate_frame
+from modfl.grasp.partition import partition_scenes, scene_family_mix
+from modfl.grasp.reader import GraspNetFrames, list_scenes
+from modfl.grasp import layout
+
+EVAL_SPLITS = ("seen", "similar", "novel")
+
+
+def cache_dir() -> Path:
+    if os.environ.get("MODFL_CACHE"):
+        return Path(os.environ["MODFL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "modfl"
+
+
+class PhaseSeededFrames:
+    """A client's frames whose sampling/augmentation stream follows the global numpy RNG.
+
+    The trainer seeds the global RNGs per (run, round, phase, client); drawing each sample's stream from it makes the
+    augmentation differ between rounds yet be identical on a rerun or a resume.
+    """
+
+    def __init__(self, frames: GraspNetFrames):
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict:
+        self.frames.set_epoch(int(np.random.randint(0, 2**31 - 1)))
+        return self.frames[i]
+
+
+class GPDTask(Task):
+    splits = EVAL_SPLITS
+    primary_metric = "AP"
+
+    def __init__(self, num_clients: int, seed: int, data_root: str = "", synth_preset: str = "default",
+                 scenes_per_client: int = 0, partition: str = "iid", camera: str = "kinect", num_points: int = 0,
+                 top_k: int = 50, batch_size: int = 2, augment: bool = True, eval_frames: int = 0,
+                 hints: dict | None = None):
+        hints = hints or {}
+        self.batch_size = batch_size
+        self.top_k = top_k
+        self.camera = camera
+        self.num_points = num_points or int(hints.get("num_points", 20000))
+        self.eval_frames = eval_frames
+        if data_root:
+            self.root = Path(data_root)
+            self.source = {"data_root": str(self.root)}
+        else:
+            from modfl.grasp.synth.generate import prepare_synthetic
+            self.root = prepare_synthetic(cache_dir() / "synth", synth_preset, progress=True)
+            self.source = {"synthetic": synth_preset, "root": str(self.root)}
+        train_ids = [s for s in list_scenes(self.root) if s in layout.split_range("train")]
+        if not train_ids:
+            raise ConfigError(f"{self.root}: no train scenes (ids 0..99); check --data-root")
+        k = scenes_per_client or max(1, len(train_ids) // num_clients)
+        mix = scene_family_mix(self.root, train_ids) if partition == "family" else None
+        self.client_scenes = partition_scenes(train_ids, num_clients, k, mode=partition, seed=seed, family_mix=mix)
+        self._clients = [PhaseSeededFrames(GraspNetFrames(self.root, scene_ids=sc, camera=camera,
+                                                          num_points=self.num_points, augment=augment, seed=seed + c))
+                         for c, sc in enumerate(self.client_scenes)]
+        self._eval_sets: dict[str, GraspNetFrames] = {}
+        self._loader = SceneLoader(self.root, camera)
+        self.partition_mode = partition
+
+    @property
+    def num_clients(self) -> int:
+        return len(self._clients)
+
+    def client_dataset(self, client_id: int) -> Sequence[Any]:
+        return self._clients[client_id]
+
+    def collate(self, samples: list[Any]) -> Any:
+        from modfl.models.economicgrasp.collate import collate
+        return collate(samples)
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.source, "camera": self.camera, "partition": self.partition_mode,
+                "client_scenes": {str(c): sc for c, sc in enumerate(self.client_scenes)}}
+
+    def _eval_set(self, split: str) -> GraspNetFrames | None:
+        if split not in self._eval_sets:
+            ids = [s for s in list_scenes(self.root) if s in layout.split_range(split)]
+            if not ids:
+                return None
+            self._eval_sets[split] = GraspNetFrames(self.root, scene_ids=ids, camera=self.camera,
+                                                    num_points=self.num_points, augment=False, labels=False, seed=0)
+        return self._eval_sets[split]
+
+    def evaluate(self, model: nn.Module, split: str) -> dict[str, float]:
+        ds = self._eval_set(split)
+        if ds is None:
+            return {}
+        idx = list(range(len(ds)))
+        if self.eval_frames:
+            idx = idx[: self.eval_frames]
+        precisions = []
+        for i in range(0, len(idx), self.batch_size):
+            samples = [ds[j] for j in idx[i:i + self.batch_size]]
+            batch = {"point_clouds": torch.stack([torch.as_tensor(s["point_clouds"]) for s in samples])}
+            batch["point_clouds"] = batch["point_clouds"].to(next(model.parameters()).device)
+            with torch.no_grad():
+                grasps = model.predict(batch)
+            for s, g in zip(samples, grasps):
+                geo = self._loader.frame(int(s["scene_id"]), int(s["ann_id"]))
+                res = evaluate_frame(np.asarray(g, dtype=np.float32), geo, top_k=self.top_k)
+                precisions.append(res.precision)
+        p = np.stack(precisions)                        # (frames, top_k, 6 friction coefficients)
+        ap_mu = p.mean(axis=(0, 1))                      # per mu in (0.2, 0.4, ..., 1.2)
+        return {"AP": float(100 * p.mean()), "AP_0.8": float(100 * ap_mu[3]), "AP_0.4": float(100 * ap_mu[1]),
+                "frames": float(len(precisions))}
+
+    def evaluate_splits(self, model: nn.Module, splits: Sequence[str]) -> dict[str, dict[str, float]]:
+        out = {s: self.evaluate(model, s) for s in splits}
+        present = [s for s in EVAL_SPLITS if out.get(s)]
+        if present:
+            out["overall"] = {k: float(np.mean([out[s][k] for s in present])) for k in ("AP", "AP_0.8", "AP_0.4")}
+        return {k: v for k, v in out.items() if v}
+
+
+def build(num_clients: int, seed: int, **knobs) -> GPDTask:
+    if knobs.get("partition", "iid") not in ("iid", "family"):
+        raise ConfigError(f"--partition must be iid or family, not {knobs['partition']!r}")
+    return GPDTask(num_clients, seed, **knobs)
+
+
+PLUGIN = TaskSpec(
+    name="gpd",
+    description="6-DoF grasp pose detection on GraspNet-format data (synthetic by default), GraspNet AP evaluation",
+    factory=build,
+    params=(
+        Param("data_root", str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)"),
+        Param("synth_preset", str, "default", "synthetic benchmark preset when no --data-root is given",
+              choices=("ci", "default", "benchmark")),
+        Param("scenes_per_client", int, 0, "train scenes per client (0: all train scenes split evenly)", min=0),
+        Param("partition", str, "iid", "client partition: iid or family (non-IID by object family)",
+              choices=("iid", "family")),
+        Param("camera", str, "kinect", "camera", choices=("kinect", "realsense")),
+        Param("num_points", int, 0, "points sampled per frame (0: the model's)", min=0),
+        Param("top_k", int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1),
+        Param("batch_size", int, 2, "local batch size (scenes)", min=1),
+        Param("augment", bool, True, "x-flip and rotation augmentation of training frames"),
+        Param("eval_frames", int, 0, "evaluate only the first N frames of each split (0: all)", min=0),
+    ),
+)

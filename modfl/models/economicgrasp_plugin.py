@@ -1,0 +1,30 @@
+"""Registry entry of the EconomicGrasp model (the model itself lives in `modfl.models.economicgrasp`)."""
+
+from __future__ import annotations
+
+from modfl.core.params import Param
+from modfl.core.plugins import ModelSpec
+
+
+def build(preset: str = "tiny", **knobs):
+    from modfl.models.economicgrasp import build_model
+    return build_model(preset, **{k: v for k, v in knobs.items() if v is not None})
+
+
+def _hints(model) -> dict:
+    return {"num_points": int(model.num_points)}
+
+
+PLUGIN = ModelSpec(
+    name="economicgrasp",
+    description="EconomicGrasp (ECCV 2024) in pure torch: backbone, graspable, view, cy_group, grasp_head",
+    factory=build,
+    task="gpd",
+    presets=("tiny", "paper", "official"),
+    default_preset="tiny",
+    params=(
+        Param("num_points", int, None, "points per cloud (default from the preset)", min=1, nullable=True),
+        Param("num_seeds", int, None, "FPS seeds per scene (default from the preset)", min=1, nullable=True),
+    ),
+    task_hints=_hints,
+)
