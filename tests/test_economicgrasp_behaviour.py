@@ -209,3 +209,14 @@ def test_few_adam_steps_overfit_one_batch():
         losses.append(float(loss.detach()))
     assert all(np.isfinite(losses))
     assert np.mean(losses[-3:]) < 0.6 * losses[0], losses
+
+
+def test_collate_keeps_ragged_extras_as_lists():
+    a, b = synthetic_sample(256, num_objects=2, seed=1), synthetic_sample(256, num_objects=3, seed=2)
+    a["object_ids"], b["object_ids"] = np.arange(2), np.arange(3)
+    a["scene_id"], b["scene_id"] = 4, 5
+    batch = collate([a, b])
+    assert batch["point_clouds"].shape == (2, 256, 3)
+    assert [t.tolist() for t in batch["object_ids"]] == [[0, 1], [0, 1, 2]]
+    assert batch["scene_id"] == [4, 5]
+    assert len(batch["grasp_points_list"][1]) == 3

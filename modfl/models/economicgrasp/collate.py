@@ -19,7 +19,8 @@ of object i, K the ranked views per label point (300 in the released labels: eve
 | `view_graspness_list`  | list of (Np_i, V)           | float32         | view graspness, column = object-frame view id      |
 | `top_view_index_list`  | list of (Np_i, K)           | integer         | object-frame view ids, best first; column k of the four grasp fields above belongs to view top_view_index[p, k] |
 
-Only `point_clouds` is needed for prediction; training needs all keys. Extra keys are carried along untouched.
+Only `point_clouds` is needed for prediction; training needs all keys. Extra keys are carried along: arrays of equal
+shape are stacked, others (e.g. per-scene object ids) and non-arrays stay per-scene lists.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ LABEL_LIST_KEYS = ("object_poses_list", "grasp_points_list", "grasp_rotations_li
                    "grasp_scores_list", "grasp_widths_list", "view_graspness_list", "top_view_index_list")
 POINT_LABEL_KEYS = ("objectness_label", "graspness_label")
 TRAIN_KEYS = ("point_clouds",) + POINT_LABEL_KEYS + LABEL_LIST_KEYS
+POINT_KEYS = ("point_clouds",) + POINT_LABEL_KEYS
 
 
 class EconomicGraspInputError(UserError):
@@ -60,14 +62,18 @@ def collate(samples: Sequence[dict]) -> dict:
         values = [s.get(key) for s in samples]
         if key in LABEL_LIST_KEYS:
             batch[key] = [[_tensor(a, f"sample {i} {key}[{j}]") for j, a in enumerate(v)] for i, v in enumerate(values)]
-        elif isinstance(values[0], (np.ndarray, torch.Tensor)):
+        elif isinstance(values[0], (np.ndarray, torch.Tensor)) and not (
+                isinstance(values[0], np.ndarray) and values[0].dtype == object):
             ts = [_tensor(v, f"sample {i} {key}") for i, v in enumerate(values)]
             shapes = {tuple(t.shape) for t in ts}
             if len(shapes) > 1:
-                raise EconomicGraspInputError(
-                    f"samples disagree on the shape of {key!r}: {sorted(shapes)}; sample every scene to the same number "
-                    f"of points (the model's num_points)")
-            batch[key] = torch.stack(ts)
+                if key in POINT_KEYS:
+                    raise EconomicGraspInputError(
+                        f"samples disagree on the shape of {key!r}: {sorted(shapes)}; sample every scene to the same "
+                        f"number of points (the model's num_points)")
+                batch[key] = ts  # per-scene extras (e.g. object ids) stay a list
+            else:
+                batch[key] = torch.stack(ts)
         else:
             batch[key] = values
     return batch

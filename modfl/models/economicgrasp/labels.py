@@ -11,7 +11,7 @@ For each seed (a point in the camera frame) and its sampled scene view v:
 3. Targets are those of object view o(v) in the point's ranked list; defaults (angle 12 = "no label", depth 4 =
    "no label", score 0, width 0.1) when o(v) is not in the list. The view-graspness target of scene view j is the
    point's view graspness at o(j).
-4. valid = (seed to label point < 5 mm) and (o(v) was found).
+4. valid = (seed to label point < label_distance, 5 mm upstream) and (o(v) was found).
 5. The rotation handed to the cylinder grouping is the object view's template rotation (angle 0) turned by the pose,
    so the in-plane angle label stays relative to the frame it was defined in.
 
@@ -49,7 +49,7 @@ class SeedTargets:
 
 
 def _scene_targets(seed_xyz: torch.Tensor, view_idx: torch.Tensor, sample: dict, b: int, num_view: int,
-                   num_angle: int, num_depth: int):
+                   num_angle: int, num_depth: int, label_distance: float):
     device, dtype = seed_xyz.device, seed_xyz.dtype
     m = seed_xyz.shape[0]
     templates = grasp_views(num_view, device=device, dtype=dtype)
@@ -107,15 +107,19 @@ def _scene_targets(seed_xyz: torch.Tensor, view_idx: torch.Tensor, sample: dict,
     score = torch.where(found, scores[rows, k], defaults["score"])
     width = torch.where(found, widths[rows, k], defaults["width"])
     view_graspness = torch.gather(vgrasp[rows], 1, view_match[obj])  # (M, V) in scene view order
-    near = dist < VALID_LABEL_DISTANCE
+    near = dist < label_distance
     return dict(angle=angle, depth=depth, score=score, width=width, view_graspness=view_graspness,
                 valid=near & found, view_rot=scene_view_rot[obj, view_idx], valid_points=near.sum())
 
 
 def process_grasp_labels(seed_xyz: torch.Tensor, view_idx: torch.Tensor, batch: dict, num_view: int = 300,
-                         num_angle: int = 12, num_depth: int = 4) -> SeedTargets:
-    """Per-seed targets for seeds (B, M, 3) and their sampled view indices (B, M); see the module docstring."""
-    per = [_scene_targets(seed_xyz[b], view_idx[b], batch, b, num_view, num_angle, num_depth)
+                         num_angle: int = 12, num_depth: int = 4,
+                         label_distance: float = VALID_LABEL_DISTANCE) -> SeedTargets:
+    """Per-seed targets for seeds (B, M, 3) and their sampled view indices (B, M); see the module docstring.
+
+    `label_distance` is upstream's 5 mm; label sets sparser than GraspNet's may need more to supervise any seed.
+    """
+    per = [_scene_targets(seed_xyz[b], view_idx[b], batch, b, num_view, num_angle, num_depth, label_distance)
            for b in range(seed_xyz.shape[0])]
     stack = {key: torch.stack([p[key] for p in per]) for key in per[0]}
     return SeedTargets(**stack)

@@ -37,19 +37,21 @@ class EconomicGrasp(nn.Module):
     def __init__(self, planes=(32, 64, 128, 256, 192, 192, 192, 192), init_dim: int = 32, seed_feat_dim: int = 512,
                  num_points: int = 20000, num_seeds: int = 1024, num_view: int = 300, num_angle: int = 12,
                  num_depth: int = 4, nsample: int = 16, cylinder_radius: float = 0.05, hmin: float = -0.02,
-                 hmax: float = 0.04, graspness_threshold: float = 0.1, crop_dim: int = 256, head_dim: int = 64,
-                 voxel_size: float = 0.005, score_decode: str = "softmax"):
+                 hmax: float = 0.04, graspness_threshold: float = 0.1, label_distance: float = 0.005,
+                 crop_dim: int = 256, head_dim: int = 64, voxel_size: float = 0.005, score_decode: str = "softmax"):
         super().__init__()
         if score_decode not in ("softmax", "raw"):
             raise UserError(f"score_decode must be 'softmax' or 'raw', got {score_decode!r}")
         self.config = dict(planes=tuple(planes), init_dim=init_dim, seed_feat_dim=seed_feat_dim, num_points=num_points,
                            num_seeds=num_seeds, num_view=num_view, num_angle=num_angle, num_depth=num_depth,
                            nsample=nsample, cylinder_radius=cylinder_radius, hmin=hmin, hmax=hmax,
-                           graspness_threshold=graspness_threshold, crop_dim=crop_dim, head_dim=head_dim,
+                           graspness_threshold=graspness_threshold, label_distance=label_distance,
+                           crop_dim=crop_dim, head_dim=head_dim,
                            voxel_size=voxel_size, score_decode=score_decode)
         self.num_points, self.num_seeds, self.num_view = num_points, num_seeds, num_view
         self.num_angle, self.num_depth = num_angle, num_depth
         self.voxel_size, self.graspness_threshold, self.score_decode = voxel_size, graspness_threshold, score_decode
+        self.label_distance = label_distance
         self.backbone = TDUnet(3, seed_feat_dim, planes, init_dim)
         self.graspable = GraspableNet(seed_feat_dim)
         self.view = ViewNet(seed_feat_dim, num_view)
@@ -137,7 +139,8 @@ class EconomicGrasp(nn.Module):
         seed_feats = seed_feats + res
         if with_labels:
             view_idx = sample_views(view_score)
-            targets = process_grasp_labels(seed_xyz, view_idx, batch, self.num_view, self.num_angle, self.num_depth)
+            targets = process_grasp_labels(seed_xyz, view_idx, batch, self.num_view, self.num_angle, self.num_depth,
+                                           self.label_distance)
             out["targets"] = targets
             rot = targets.view_rot
         else:

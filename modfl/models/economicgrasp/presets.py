@@ -17,6 +17,7 @@ _COMMON = dict(
     hmin=-0.02,
     hmax=0.04,
     graspness_threshold=0.1,
+    label_distance=0.005,
     crop_dim=256,
     head_dim=64,
     seed_feat_dim=512,

@@ -20,12 +20,17 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def synthetic_sample(num_points: int = 4096, num_objects: int = 3, label_points: int = 64, num_views: int = 300,
-                     seed: int = 0) -> dict:
-    """One scene dict with every key `collate` documents (numpy, camera frame, metres)."""
+                     seed: int = 0, table_half_extent: tuple[float, float] = (0.15, 0.12)) -> dict:
+    """One scene dict with every key `collate` documents (numpy, camera frame, metres).
+
+    `table_half_extent` sets the visible table (x, y) half sizes; (0.3, 0.25) with 20000 points gives about as many
+    5 mm voxels (~11k) as a GraspNet-1B frame, which the benchmarks use.
+    """
     rng = np.random.default_rng(seed)
     n_obj_pts = int(num_points * 0.4) // num_objects
     n_table = num_points - n_obj_pts * num_objects
-    table = np.stack([rng.uniform(-0.15, 0.15, n_table), rng.uniform(-0.12, 0.12, n_table),
+    hx, hy = table_half_extent
+    table = np.stack([rng.uniform(-hx, hx, n_table), rng.uniform(-hy, hy, n_table),
                       0.6 + rng.normal(0, 0.001, n_table)], axis=1)
     clouds, objectness, poses, label_pts = [table], [np.zeros(n_table, np.int64)], [], []
     for o in range(num_objects):

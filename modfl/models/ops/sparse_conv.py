@@ -12,8 +12,8 @@ Semantics (all in level-local units):
 - transposed stride-2, K = 2: out[c] = in[floor(c/2)] @ W[c - 2 floor(c/2)], written onto the finer level the coarse
   level was built from (ME reuses the encoder's coordinates the same way).
 
-Each conv does one gather, one matmul per kernel offset and one index_add, so autograd gives the gradients and the
-same code runs on CPU and CUDA.
+Each conv is gathers, one matmul per kernel offset and index_adds, so autograd gives the gradients and the same
+code runs on CPU and CUDA.
 """
 
 from __future__ import annotations
@@ -75,10 +75,10 @@ class SparseConv3d(nn.Module):
         else:
             km = x.level.kernel_map(self.kernel_size)
             out = f @ self.kernel[km.center]
-            if km.counts:
-                gathered = f.index_select(0, km.in_idx)
-                prods = _grouped_matmul(gathered, km.counts, [self.kernel[k] for k in km.offsets_used])
-                out = out.index_add(0, km.out_idx, prods)
+            # one small gather-matmul-scatter per offset keeps the products cache-sized; measured faster (and
+            # lighter) than gathering all pairs at once and concatenating the products
+            for k, oi, ii in zip(km.offsets_used, km.out_split, km.in_split):
+                out.index_add_(0, oi, f.index_select(0, ii) @ self.kernel[k])
         if self.bias is not None:
             out = out + self.bias
         return x.replace(out)

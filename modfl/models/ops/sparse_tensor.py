@@ -47,6 +47,11 @@ class KernelMap:
     offsets_used: list[int]  # kernel indices k, in order, that have at least one pair
     center: int | None
 
+    def __post_init__(self):
+        # per-offset views, split once because every conv at this level walks them
+        self.out_split = torch.split(self.out_idx, self.counts)
+        self.in_split = torch.split(self.in_idx, self.counts)
+
 
 @dataclass
 class StrideMap:
