@@ -10,7 +10,7 @@ from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.partition import ModulePartition
 from modfl.core.strategy import PhaseResult, StrategyContext
 from modfl.errors import ConfigError
-from modfl.strategies.fedlama import (FedLAMA, adjusts_after, assign_intervals, first_adjustment, is_weight_like,
+from modfl.strategies.fedlama import (ENGINE_UPLOADS_VALUES, FedLAMA, adjusts_after, assign_intervals, first_adjustment, is_weight_like,
                                       layer_discrepancy, spread_from_moments, sync_set)
 
 
@@ -201,3 +201,20 @@ def test_cohort_larger_than_federation_is_rejected():
     s = FedLAMA(clients_per_round=4)
     with pytest.raises(ConfigError, match="exceeds the federation's 3 clients"):
         s.setup(_ctx())
+
+
+# -- the plugin contract kit (synthetic updates, real aggregation) -------------------------------------------------------
+def test_contract_kit_before_relaxation_clients_stay_in_sync():
+    from modfl.strategies.fedlama import PLUGIN
+    from modfl.testing import check_strategy_plugin
+    check_strategy_plugin(PLUGIN, {"clients_per_round": 2}, rounds=4, strict_sync=True)
+
+
+@pytest.mark.skipif(not ENGINE_UPLOADS_VALUES, reason="relaxation needs Phase.upload_values (docs/fedlama.md)")
+@pytest.mark.parametrize("params", [{"warmup_rounds": 0}, {"warmup_rounds": 1, "granularity": "module",
+                                                         "clients_per_round": 3, "weighted": True}])
+def test_contract_kit_with_relaxed_layers(params):
+    from modfl.strategies.fedlama import PLUGIN
+    from modfl.testing import check_strategy_plugin
+    # relaxed layers are local copies on purpose, so the kit's "upload only from the server's copy" rule is off
+    check_strategy_plugin(PLUGIN, params, rounds=7, strict_sync=False)

@@ -256,7 +256,8 @@ class FedLAMA(Strategy):
             # the previous block ended with every layer synced: only clients outside its cohort hold a stale model
             newcomers = tuple(c for c in self.cohort if c not in self.last_cohort)
             if newcomers and len(newcomers) < len(self.cohort):
-                return Phase("catchup", train=(), upload=(), download=self.ctx.modules, local_epochs=0,
+                # nothing trains (train is empty), so the one epoch is a formality
+                return Phase("catchup", train=(), upload=(), download=self.ctx.modules, local_epochs=1,
                              clients=newcomers, apply=False)
             return self._sync_phase(r, download_all=bool(newcomers))
         return self._sync_phase(r, download_all=False)
