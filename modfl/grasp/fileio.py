@@ -71,7 +71,7 @@ def png_bytes(img: np.ndarray) -> bytes:
     else:
         raise TypeError(f"cannot write a PNG from a {img.dtype} array of shape {img.shape}")
     buf = io.BytesIO()
-    pil.save(buf, format="PNG", compress_level=6)
+    pil.save(buf, format="PNG", compress_level=3)
     return buf.getvalue()
 
 

@@ -89,8 +89,8 @@ class SynthParams:
 
 PRESETS: dict[str, SynthParams] = {
     # tests: a handful of objects, tiny images; the label grid is still GraspNet's full 300 x 12 x 4
-    "ci": SynthParams(n_seen=4, n_similar=2, n_novel=3, label_points=24, train_scenes=3, test_scenes=1, views=2,
-                      width=160, height=90, min_objects=3, max_objects=4, model_points=800, sdf_cells=12),
+    "ci": SynthParams(n_seen=4, n_similar=2, n_novel=2, label_points=16, train_scenes=3, test_scenes=1, views=2,
+                      width=160, height=90, min_objects=2, max_objects=4, model_points=800, sdf_cells=12),
     # `modfl train`'s quick default: generation well under two minutes on 2 cores
     "default": SynthParams(n_seen=18, n_similar=6, n_novel=6, label_points=64, train_scenes=20, test_scenes=4, views=2,
                            model_points=2000, sdf_cells=24),

@@ -129,29 +129,37 @@ def gripper_collisions(
         if not cand.any():
             continue
         R = rotations[i] if per_point_rot else rotations
-        va = np.nonzero(cand.any(-1).reshape(-1))[0]
+        flat_cand = cand.reshape(-1, D)
+        va = np.nonzero(flat_cand.any(-1))[0]
         Rva = R.reshape(-1, 3, 3)[va]  # (G,3,3)
         wva = widths[i].reshape(-1, D)[va]  # (G,D)
         hit = np.zeros((len(va), D), dtype=bool)
         if table_height is not None:
             # lowest point of the gripper box: corner argument along the table normal (z)
-            u = Rva[:, 2, :]  # z row = table normal expressed in gripper-local axes
+            u = Rva[:, 2, :]  # the table normal in gripper-local axes
             low = (points[i, 2] - table_height + np.minimum(u[:, None, 0] * x_lo, u[:, None, 0] * DEPTH_BINS[None, :])
                    - np.abs(u[:, None, 1]) * (wva / 2 + gripper.finger_width) - np.abs(u[:, None, 2]) * gripper.height / 2)
             hit |= low < 0
         if tree is not None:
-            near = tree.query_ball_point(points[i], reach)
-            if near:
-                q = (cloud[near] - points[i]) @ Rva  # (G,K,3) gripper-local coordinates
-                slab = (np.abs(q[..., 2]) < gripper.height / 2) & (q[..., 0] > x_lo) & (q[..., 0] < DEPTH_BINS[-1])
-                slab &= np.abs(q[..., 1]) < gripper.max_width / 2 + gripper.finger_width
-                g_idx, k_idx = np.nonzero(slab)
-                if g_idx.size:
-                    loc = q[g_idx, k_idx]  # (n,3)
-                    body, _ = classify_local_points(loc[:, None, :], wva[g_idx], DEPTH_BINS[None, :], gripper)
-                    any_hit = np.zeros((len(va), D), dtype=bool)
-                    np.logical_or.at(any_hit, g_idx, body)
-                    hit |= any_hit
+            todo = np.nonzero((flat_cand[va] & ~hit).any(-1))[0]  # rotations with a grasp still undecided
+            near = tree.query_ball_point(points[i], reach) if todo.size else []
+            if len(near):
+                diff = cloud[near] - points[i]  # (K,3)
+                Rt = Rva[todo]
+                # height slab first: one matmul, and it rejects most (rotation, point) pairs
+                qz = diff @ Rt[:, :, 2].T  # (K,G')
+                k_idx, g_idx = np.nonzero(np.abs(qz) < gripper.height / 2)
+                if k_idx.size:
+                    d_sel = diff[k_idx]
+                    qx = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 0])
+                    qy = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 1])
+                    keep = (qx > x_lo) & (qx < DEPTH_BINS[-1]) & (np.abs(qy) < gripper.max_width / 2 + gripper.finger_width)
+                    if keep.any():
+                        loc = np.stack([qx[keep], qy[keep], qz[k_idx[keep], g_idx[keep]]], axis=-1)
+                        gk = todo[g_idx[keep]]
+                        body, _ = classify_local_points(loc[:, None, :], wva[gk], DEPTH_BINS[None, :], gripper)
+                        flat_idx = (gk[:, None] * D + np.arange(D)[None, :])[body]
+                        hit |= (np.bincount(flat_idx, minlength=len(va) * D) > 0).reshape(len(va), D)
         flat = out[i].reshape(-1, D)
         flat[va] = hit
         out[i] = flat.reshape(V, A, D)

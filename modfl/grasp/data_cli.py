@@ -1,0 +1,64 @@
+"""`modfl data ...`: check a GraspNet-1B root, generate the synthetic benchmark.
+
+The lead mounts `app` on the main CLI (`app.add_typer(data_app, name="data")`). User errors raise
+`modfl.errors.UserError`; the main CLI prints them as one line and exits 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from modfl.errors import DataError
+
+app = typer.Typer(help="GraspNet-1B data: check a root, generate the synthetic benchmark.", no_args_is_help=True)
+
+
+@app.command("check")
+def check(
+    root: Path = typer.Argument(..., help="dataset root (holds scenes/, models/, grasp_label/ ...)"),
+    deep: bool = typer.Option(False, "--deep", help="check the contents of every frame, not just the first and last"),
+    camera: Optional[str] = typer.Option(None, "--camera", help="check one camera only (kinect or realsense)"),
+) -> None:
+    """Validate ROOT and list exactly what is missing or malformed."""
+    from rich.console import Console
+
+    from modfl.grasp import layout
+    from modfl.grasp.rootcheck import check_root
+
+    cams = (layout.check_camera(camera),) if camera else None
+    rep = check_root(root, deep=deep, cameras=cams)
+    con = Console()
+    con.print(rep.summary())
+    for w in rep.warnings:
+        con.print(f"[yellow]warning[/]: {w}", highlight=False)
+    for p in rep.problems:
+        con.print(f"[red]problem[/]: {p}", highlight=False)
+    if not rep.ok:
+        raise DataError(f"{root}: {len(rep.problems)} problem(s) found; first: {rep.problems[0]}")
+    con.print("[green]ok[/]")
+
+
+@app.command("synth")
+def synth(
+    out: Path = typer.Option(..., "--out", help="empty folder to write the root into"),
+    scenes: Optional[int] = typer.Option(None, "--scenes", help="train scenes (ids 0..N-1, at most 100)"),
+    views: Optional[int] = typer.Option(None, "--views", help="camera views (frames) per scene"),
+    seed: int = typer.Option(0, "--seed", help="generator seed; same seed, same bytes"),
+    preset: str = typer.Option("default", "--preset", help="ci, default or benchmark"),
+    test_scenes: Optional[int] = typer.Option(None, "--test-scenes", help="scenes per test split (seen/similar/novel)"),
+    procs: int = typer.Option(2, "--procs", help="worker processes"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+) -> None:
+    """Generate a synthetic GraspNet-1B-format root (object library, scenes, labels)."""
+    import time
+
+    from modfl.grasp.synth.generate import preset_params, synth_into
+
+    p = preset_params(preset, train_scenes=scenes, views=views, seed=seed, test_scenes=test_scenes)
+    t0 = time.perf_counter()
+    root = synth_into(out, p, procs=max(1, procs), progress=not quiet)
+    typer.echo(f"{root}: synthetic root ready ({p.train_scenes} train + 3x{p.test_scenes} test scenes x {p.views} views, "
+               f"{p.n_objects} objects, key {p.key()}, {time.perf_counter() - t0:.1f} s)")
