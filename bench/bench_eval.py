@@ -76,7 +76,10 @@ def predicted_grasps(scene: SceneGeometry, n: int, seed: int) -> np.ndarray:
 def per_grasp_loop(scene: SceneGeometry, res) -> float:
     """The collision + force-closure stages one grasp at a time, on the grasps the evaluator kept."""
     posed = scene.posed_points()
-    cloud = np.concatenate(posed + [scene.table_points])
+    models = np.concatenate(posed)
+    lo, hi = models.min(axis=0) - CROP_MARGIN, models.max(axis=0) + CROP_MARGIN
+    tp = scene.table_points
+    cloud = np.concatenate(posed + [tp[np.all((tp > lo) & (tp < hi), axis=1)]])  # same pre-crop as the evaluator
     t0 = time.perf_counter()
     for g, i in zip(res.grasps, res.object_index):
         rot, trans, w, d = g[4:13].reshape(1, 3, 3), g[13:16][None], g[1:2], g[3:4]
@@ -108,9 +111,8 @@ def main() -> None:
             t0 = time.perf_counter()
             res = evaluate_frame(g, scene)
             times.append(time.perf_counter() - t0)
-            loops.append(per_grasp_loop(scene, res) + 0.0)
+            loops.append(per_grasp_loop(scene, res))
         t = float(np.median(times))
-        # loop baseline covers only stages 5–6; add our own time for the stages it skips
         loop = float(np.median(loops))
         non_colliding = int((~(res.collision | res.empty)).sum())
         ref = REFERENCE_S_PER_GRASP * non_colliding
