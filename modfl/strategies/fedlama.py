@@ -349,8 +349,8 @@ class FedLAMA(Strategy):
         high = m * per_client_high + (m * w if R else 0) + catchup_high
         shapes_known = bool(self.shapes)
         note = (f"intervals adapt to the measured layer discrepancy, so the cost can only be bounded in advance: "
-                f"every layer syncs in rounds 1..{min(a, R)} and at every {phi}th round; in the {partial_rounds} other "
-                f"round(s) the relaxed layers stay local (low: all eligible layers relaxed, high: "
+                f"every layer syncs in rounds 1..{min(a, R)} and in every round divisible by {phi}; in the "
+                f"{partial_rounds} other round(s) the relaxed layers stay local (low: all eligible layers relaxed, high: "
                 f"{'the smallest one' if self.include_crossing else 'none'})")
         if m < n:
             note += f"; up to {min(m, n - m)} re-joining client(s) per block download the full model"
