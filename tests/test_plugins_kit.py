@@ -143,7 +143,7 @@ class FixedEncoder(ToyNet):
 class BadLossType(ToyNet):
     def training_loss(self, batch):
         loss, m = super().training_loss(batch)
-        return float(loss), m
+        return float(loss.detach()), m
 
 
 def test_model_contract_mistakes_are_reported():
@@ -223,8 +223,8 @@ def test_inconsistent_phases_are_reported():
     with pytest.raises(ContractViolation) as e:
         check_strategy(lambda: NoRedownload())
     msg = str(e.value)
-    assert "round 0 phase 'partial'" in msg and "upload an update of module 'cls_head'" in msg
-    assert "send 'cls_head' down first" in msg
+    assert "round 0 phase 'partial'" in msg and "upload updates of module(s) cls_head, reg_head computed from copies" in msg
+    assert "send them down first" in msg and "later phases with stale uploads are not listed" in msg
     with pytest.raises(ContractViolation, match=r"uploads module\(s\) it does not train: fusion, cls_head, reg_head"):
         check_strategy(lambda: UploadsFrozen())
     with pytest.raises(ContractViolation, match=r"train='encoder', a string; give a tuple of module names"):

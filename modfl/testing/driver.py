@@ -72,6 +72,7 @@ class StrategyDriver:
         self._agree_slope = dict(zip(partition.names, rng.uniform(-1.0, 1.0, n)))
         # version bookkeeping: the server's version of each key; each client's (None = no server copy / changed locally)
         self._next_version = 1
+        self._stale_phases = 0
         self._server = {k: 0 for k in self.template}
         self._client: dict[int, dict[str, int | None]] = {c: {k: None for k in self.template}
                                                           for c in range(num_clients)}
@@ -195,17 +196,20 @@ class StrategyDriver:
             for k in down:
                 self._client[c][k] = self._server[k]
         if self.strict_sync and up:
-            stale: dict[str, list[int]] = {}
-            for c in clients:
-                for k in up:
-                    if self._client[c][k] != self._server[k]:
-                        stale.setdefault(self.ctx.key_module[k], []).append(c)
-            for m, cs in stale.items():
-                cs = sorted(set(cs))
-                f.add(f"round {r} phase {phase.name!r}: client(s) {short(cs)} upload an update of module {m!r} computed "
-                      f"from a copy that is not the server's current one (never received, or changed locally since); "
-                      f"the server would add it to a different base - send {m!r} down first (download, or the previous "
-                      f"phase's broadcast_after), or pass strict_sync=False if clients keep local copies on purpose")
+            stale_mods = [m for m in self.partition.names
+                          if any(self.ctx.key_module[k] == m and self._client[c][k] != self._server[k]
+                                 for c in clients for k in up)]
+            stale_clients = sorted({c for c in clients for k in up if self._client[c][k] != self._server[k]})
+            if stale_mods:
+                self._stale_phases += 1
+                if self._stale_phases <= 3:
+                    f.add(f"round {r} phase {phase.name!r}: client(s) {short(stale_clients)} upload updates of "
+                          f"module(s) {', '.join(stale_mods)} computed from copies that are not the server's current "
+                          "ones (never received, or changed locally since), so the server would add them to a "
+                          "different base; send them down first (download, or the previous phase's broadcast_after), "
+                          "or pass strict_sync=False if clients keep local copies on purpose")
+                elif self._stale_phases == 4:
+                    f.add("(later phases with stale uploads are not listed)")
         for c in clients:
             for k, mod in self.ctx.key_module.items():
                 if mod in trained:
