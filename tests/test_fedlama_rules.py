@@ -1,7 +1,6 @@
 """FedLAMA's rules checked against the spec's test vectors and hand-computed cases (no training)."""
 
 import json
-import math
 
 import pytest
 import torch
