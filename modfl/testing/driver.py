@@ -195,7 +195,8 @@ class StrategyDriver:
         for c in clients:
             for k in down:
                 self._client[c][k] = self._server[k]
-        if self.strict_sync and up:
+        # an engine that uploads tensor values (the server subtracts its own copy) has no client-side base to check
+        if self.strict_sync and up and not getattr(phase, "upload_values", False):
             stale_mods = [m for m in self.partition.names
                           if any(self.ctx.key_module[k] == m and self._client[c][k] != self._server[k]
                                  for c in clients for k in up)]
