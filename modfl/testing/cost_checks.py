@@ -7,7 +7,8 @@ from torch import nn
 from modfl.core.ledger import CommLedger
 from modfl.core.task import Task
 from modfl.testing.harness import build_federation
-from modfl.testing.strategy_checks import StrategyFactory, _check_estimate
+from modfl.testing.estimate import compare_estimate
+from modfl.testing.strategy_checks import StrategyFactory
 from modfl.testing.violation import Findings
 
 
@@ -28,6 +29,6 @@ def check_cost_matches_ledger(make_strategy: StrategyFactory, model: nn.Module, 
     if summary["rounds_completed"] != rounds:
         f.add(f"the run completed {summary['rounds_completed']} of {rounds} rounds ({summary['stopped']})")
     actual = fed.ledger.total()
-    _check_estimate(est, actual, rounds, f, f"the ledger of a real {rounds}-round run on {task.num_clients} clients")
+    compare_estimate(est, actual, rounds, f, f"the ledger of a real {rounds}-round run on {task.num_clients} clients")
     f.raise_if_any()
     return fed.ledger

@@ -13,8 +13,9 @@ from typing import Callable, Mapping
 from torch import nn
 
 from modfl.core import plugins
-from modfl.core.strategy import CostEstimate, Strategy
+from modfl.core.strategy import Strategy
 from modfl.testing.driver import PhaseRecord, StrategyDriver, phase_difference
+from modfl.testing.estimate import compare_estimate
 from modfl.testing.violation import Findings
 
 StrategyFactory = Callable[[], Strategy]
@@ -85,30 +86,10 @@ def check_strategy(make_strategy: StrategyFactory, model: nn.Module | None = Non
     label = fresh.label()
     if not isinstance(label, str) or not label:
         f.add(f"label() returned {label!r}; return a short method name such as 't1' or 'a2'")
-    _check_estimate(fresh.estimate_cost(driver.ctx), driver.total_bytes, rounds, f,
+    compare_estimate(fresh.estimate_cost(driver.ctx), driver.total_bytes, rounds, f,
                     "the bytes its phases move on synthetic updates")
     f.raise_if_any()
     return records
-
-
-def _check_estimate(est, actual: int, rounds: int, f: Findings, against: str) -> None:
-    if est is None:
-        return
-    if not isinstance(est, CostEstimate):
-        f.add(f"estimate_cost() returned {type(est).__name__}; return a modfl.core.strategy.CostEstimate or None")
-        return
-    ints = all(isinstance(v, int) and not isinstance(v, bool) for v in (est.low, est.high))
-    if not ints or est.low < 0 or est.high < est.low:
-        f.add(f"estimate_cost() gives low={est.low!r}, high={est.high!r}; they must be ints with 0 <= low <= high")
-        return
-    if est.exact and est.low != est.high:
-        f.add(f"estimate_cost() says exact but low {est.low} != high {est.high}")
-    if est.exact and actual != est.low:
-        f.add(f"estimate_cost() announces exactly {est.low} bytes ({est.formula}) for {rounds} rounds, but "
-              f"{against} total {actual} (off by {actual - est.low:+d}); fix the formula or the phases")
-    elif not est.exact and not est.low <= actual <= est.high:
-        f.add(f"estimate_cost() bounds the cost to [{est.low}, {est.high}] bytes ({est.formula}) for {rounds} rounds, "
-              f"but {against} total {actual}; widen the bounds or fix the phases")
 
 
 def check_state_roundtrip(make_strategy: StrategyFactory, model: nn.Module | None = None, *, num_clients: int = 4,
