@@ -62,3 +62,16 @@ def synth(
     root = synth_into(out, p, procs=max(1, procs), progress=not quiet)
     typer.echo(f"{root}: synthetic root ready ({p.train_scenes} train + 3x{p.test_scenes} test scenes x {p.views} views, "
                f"{p.n_objects} objects, key {p.key()}, {time.perf_counter() - t0:.1f} s)")
+
+
+@app.command("labels")
+def labels(
+    root: Path = typer.Argument(..., help="dataset root with grasp_label/ and collision_label/"),
+    camera: str = typer.Option("kinect", "--camera", help="kinect or realsense"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="rebuild files that already exist"),
+) -> None:
+    """Build EconomicGrasp's economic labels and GSNet graspness that a downloaded GraspNet-1B root lacks."""
+    from modfl.grasp.labelgen import build_training_labels
+
+    n = build_training_labels(root, camera=camera, overwrite=overwrite)
+    typer.echo(f"{root}: wrote {n} label file(s)")

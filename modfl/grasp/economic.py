@@ -18,24 +18,27 @@ MAX_WIDTH = 0.1
 
 def economic_labels(points: list[np.ndarray], scores: list[np.ndarray], widths: list[np.ndarray],
                     collisions: list[np.ndarray]) -> dict[str, np.ndarray]:
-    """The `economic_grasp_label_300views/<scene>_labels.npz` members for one scene (objects in meta order)."""
-    pts, pid, mu, wid = [], [], [], []
-    for i, (p, s, w, c) in enumerate(zip(points, scores, widths, collisions)):
-        s = np.array(s, dtype=np.float32, copy=True)
-        s[np.asarray(c, dtype=bool)] = 0
-        s[s < 0] = 0
-        pts.append(np.asarray(p, dtype=np.float32))
-        pid.append(np.full(len(p), i, dtype=np.int64))
-        mu.append(s)
-        wid.append(np.asarray(w, dtype=np.float32))
-    n_obj_pts = sum(len(p) for p in pts)
-    V = scores[0].shape[1] if scores else 300
-    if n_obj_pts == 0:
+    """The `economic_grasp_label_300views/<scene>_labels.npz` members for one scene (objects in meta order).
+
+    Every step is per label point, so objects are processed one at a time (a real GraspNet scene holds
+    ~10 objects x thousands of points x 14400 grasps) and the rows concatenated in object order.
+    """
+    V = scores[0].shape[1] if len(scores) else 300
+    parts = [_object_economic(i, p, s, w, c) for i, (p, s, w, c) in enumerate(zip(points, scores, widths, collisions))]
+    parts = [q for q in parts if q["points"].shape[0]]
+    if not parts:
         return _empty(V)
-    pts, pid, mu, wid = np.concatenate(pts), np.concatenate(pid), np.concatenate(mu), np.concatenate(wid)
+    return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+
+
+def _object_economic(index: int, points, scores, widths, collision) -> dict[str, np.ndarray]:
+    mu = np.array(scores, dtype=np.float32, copy=True)
+    mu[np.asarray(collision, dtype=bool)] = 0
+    mu[mu < 0] = 0
+    wid = np.asarray(widths, dtype=np.float32)
     n, V, A, D = mu.shape
     good = ((mu <= PRUNE_MU) & (mu > 0)).reshape(n, -1).any(axis=1)
-    pts, pid, mu, wid = pts[good], pid[good], mu[good], wid[good]
+    pts, mu, wid = np.asarray(points, dtype=np.float32)[good], mu[good], wid[good]
     n = len(pts)
     if n == 0:
         return _empty(V)
@@ -47,19 +50,18 @@ def economic_labels(points: list[np.ndarray], scores: list[np.ndarray], widths: 
     s_d = np.take_along_axis(score, best_d[..., None], -1)[..., 0]
     w_d = np.take_along_axis(wid, best_d[..., None], -1)[..., 0]
     best_a = s_d.argmax(axis=-1)  # (n,V): best angle per view
-    rot = best_a
     dep = np.take_along_axis(best_d, best_a[..., None], -1)[..., 0]
     sc = np.take_along_axis(s_d, best_a[..., None], -1)[..., 0]
     wd = np.take_along_axis(w_d, best_a[..., None], -1)[..., 0]
     top = np.argsort(-vg, axis=1, kind="stable")  # all views, sorted by view graspness
     g = lambda a: np.take_along_axis(a, top, 1)  # noqa: E731
     return {
-        "points": pts.astype(np.float32),
-        "rotations": g(rot).astype(np.uint8),
+        "points": pts,
+        "rotations": g(best_a).astype(np.uint8),
         "depth": g(dep).astype(np.uint8),
         "scores": (g(sc) * np.float32(10)).astype(np.uint8),
         "widths": np.clip(g(wd) * np.float32(1000), 0, 255).astype(np.uint8),
-        "pointid": pid.astype(np.uint8),
+        "pointid": np.full(n, index, dtype=np.uint8),
         "vgraspness": vg.astype(np.float32),
         "topview": top.astype(np.uint16),
     }

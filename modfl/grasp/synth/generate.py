@@ -25,7 +25,7 @@ from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import backproject, workspace_mask
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
 SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 
@@ -170,6 +170,8 @@ def object_stage(p: SynthParams, root: Path, obj_id: int) -> None:
     pts = cand[farthest_points(cand, p.label_points)]
     scene = make_raycasting_scene((obj.vertices, obj.triangles))
     _, mu, width = antipodal_labels(scene, pts)
+    # whole millimetres, rounded up (the opening never undershoots): the width channel then deflates well
+    width = (np.ceil(np.round(width * 1000.0, 3)) / 1000.0).astype(np.float32)
     cloud = voxel_downsample(dense, p.collision_voxel)
     selfcol = gripper_collisions(pts, grasp_rotations(), mu > 0, width, cloud)
     P, V, A, D = mu.shape
@@ -304,7 +306,8 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
         cloud = backproject(depth, K, layout.FACTOR_DEPTH)
         mask = (depth > 0) & workspace_mask(cloud, r.seg, cam0_wrt_table @ camera_poses[ann])
         lp_cam = label_pts_table @ table_to_cam[:3, :3].T + table_to_cam[:3, 3]
-        save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, obj_graspness))
+        # float16 halves the largest per-frame file; values are in [0,1] (error < 5e-4) and loaders cast to float32
+        save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, obj_graspness).astype(np.float16))
 
 
 # ---------------------------------------------------------------- orchestration
@@ -347,15 +350,27 @@ def read_manifest(root: Path) -> dict | None:
         return None
 
 
-def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = True) -> Path:
-    """Write a complete synthetic root at `root` (which must be empty or absent)."""
+def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = True,
+                  timings: dict | None = None) -> Path:
+    """Write a complete synthetic root at `root` (which must be empty or absent).
+
+    `timings`, when given, receives the wall seconds of the "objects", "train" and "test" stages.
+    """
     p.validate()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     params = dataclasses.asdict(p)
-    obj_jobs = [("object", params, str(root), i, 0) for i in range(p.n_objects)]
-    scene_jobs = [("scene", params, str(root), split, s) for split, ids in p.scene_ids().items() for s in ids]
-    _run_stages([obj_jobs, scene_jobs], ["object labels", "scenes"], procs, progress)
+    ids = p.scene_ids()
+    stages = {
+        "objects": [("object", params, str(root), i, 0) for i in range(p.n_objects)],
+        "train": [("scene", params, str(root), "train", s) for s in ids["train"]],
+        "test": [("scene", params, str(root), split, s) for split in ("test_seen", "test_similar", "test_novel") for s in ids[split]],
+    }
+    names = {"objects": "object labels", "train": "train scenes", "test": "test scenes"}
+    t = {}
+    _run_stages(list(stages.values()), [names[k] for k in stages], procs, progress, t, list(stages))
+    if timings is not None:
+        timings.update(t)
     atomic_write_bytes(root / layout.LIBRARY_JSON, _library_json(p))
     manifest = {"format": "modfl-synthetic-graspnet", "generator_version": GENERATOR_VERSION, "key": p.key(),
                 "params": params, "files": _digests(root)}
@@ -363,24 +378,32 @@ def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = T
     return root
 
 
-def _run_stages(stages: list[list[tuple]], names: list[str], procs: int, progress: bool) -> None:
+def _run_stages(stages: list[list[tuple]], names: list[str], procs: int, progress: bool,
+                timings: dict | None = None, keys: list[str] | None = None) -> None:
+    """Run the stages in order (each must finish before the next starts: scenes read the object labels)."""
+    import time
+    from contextlib import nullcontext
+
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    timings = {} if timings is None else timings
+    keys = keys or names
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   disable=not progress, transient=False) as bar:
         tasks = [bar.add_task(n, total=len(s)) for n, s in zip(names, stages)]
-        if procs <= 1:
-            for t, jobs in zip(tasks, stages):
-                for job in jobs:
-                    _run_job(job)
-                    bar.advance(t)
-            return
-        import multiprocessing as mp
+        if procs > 1:
+            import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(procs, initializer=_worker_init) as pool:
-            for t, jobs in zip(tasks, stages):
-                for _ in pool.imap_unordered(_run_job, jobs):
+            pool_cm = mp.get_context("spawn").Pool(procs, initializer=_worker_init)
+        else:
+            pool_cm = nullcontext(None)
+        with pool_cm as pool:
+            for key, t, jobs in zip(keys, tasks, stages):
+                t0 = time.perf_counter()
+                results = map(_run_job, jobs) if pool is None else pool.imap_unordered(_run_job, jobs)
+                for _ in results:
                     bar.advance(t)
+                timings[key] = time.perf_counter() - t0
 
 
 def prepare_synthetic(cache_dir: str | Path, preset: str = "default", procs: int = 2, progress: bool = True,
