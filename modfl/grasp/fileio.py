@@ -21,15 +21,20 @@ _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _MAT_HEADER = b"MATLAB 5.0 MAT-file, written by modfl (deterministic header)"
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a sibling temp file and rename, so a crash never leaves a half-written file."""
+def atomic_write_bytes(path: Path, data: bytes, durable: bool = False) -> None:
+    """Write via a sibling temp file and rename, so a reader never sees a half-written file.
+
+    `durable` also fsyncs before the rename (for commit markers such as a manifest; bulk data skips it,
+    because a root only counts as complete once its manifest is durably written).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "wb") as f:
         f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
 
 

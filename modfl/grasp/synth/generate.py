@@ -374,7 +374,8 @@ def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = T
     atomic_write_bytes(root / layout.LIBRARY_JSON, _library_json(p))
     manifest = {"format": "modfl-synthetic-graspnet", "generator_version": GENERATOR_VERSION, "key": p.key(),
                 "params": params, "files": _digests(root)}
-    atomic_write_bytes(root / layout.MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(root / layout.MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode(),
+                       durable=True)
     return root
 
 
