@@ -30,6 +30,8 @@ def transform_points(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 def workspace_mask(cloud: np.ndarray, seg: np.ndarray, cam_to_table: np.ndarray, margin: float = 0.02) -> np.ndarray:
     """Pixels inside the table-frame axis-aligned box of the foreground (seg>0) points, widened by `margin`.
 
+    As upstream, the box takes every seg>0 pixel, including those without depth (they sit at the camera
+    centre); this must match how a root's graspness files were made, since their rows follow this mask.
     With no foreground pixel the mask is all False, so callers see an empty frame rather than the whole room.
     """
     fg = seg > 0

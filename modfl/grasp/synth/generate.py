@@ -25,7 +25,7 @@ from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import backproject, workspace_mask
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
 SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 
@@ -288,10 +288,13 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
     for ann in range(p.views):
         r = render(posed_v, [o.triangles for o in objs], ids, cams[ann], K, p.width, p.height)
         depth = kinect_noise(r.depth_m, r.normals_cam, K, rng)
+        # Label only pixels with a depth reading. The upstream workspace box is built from every seg>0 pixel,
+        # and a hole back-projects to the camera centre, which would stretch the box up to the camera.
+        seg = np.where(depth > 0, r.seg, 0).astype(np.uint8)
         paths = layout.frame_paths(root, scene_id, p.camera, ann)
         save_png(paths["rgb"], r.rgb)
         save_png(paths["depth"], depth)
-        save_png(paths["label"], r.seg)
+        save_png(paths["label"], seg)
         table_to_cam = np.linalg.inv(cam0_wrt_table @ camera_poses[ann])
         poses_cam = np.einsum("ij,njk->nik", table_to_cam, lay.poses)
         save_mat(paths["meta"], {
@@ -304,7 +307,7 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
             {"obj_id": oid, "pos": Tc[:3, 3], "quat_wxyz": _quat_wxyz(Tc[:3, :3])} for oid, Tc in zip(ids, poses_cam)]))
         # graspness rows follow the reader's mask exactly (depth > 0 and the 2 cm workspace box)
         cloud = backproject(depth, K, layout.FACTOR_DEPTH)
-        mask = (depth > 0) & workspace_mask(cloud, r.seg, cam0_wrt_table @ camera_poses[ann])
+        mask = (depth > 0) & workspace_mask(cloud, seg, cam0_wrt_table @ camera_poses[ann])
         lp_cam = label_pts_table @ table_to_cam[:3, :3].T + table_to_cam[:3, 3]
         # float16 halves the largest per-frame file; values are in [0,1] (error < 5e-4) and loaders cast to float32
         save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, obj_graspness).astype(np.float16))
