@@ -12,6 +12,7 @@ from typing import Any, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from modfl.errors import ConfigError, UserError
@@ -53,7 +54,7 @@ def _plugin_help(strategy: str | None, model: str | None) -> None:
         groups = plugin_params(s, m)
         mspec = plugins.load("models", m)
     except UserError as e:
-        err.print(f"[red]error:[/] {e}")
+        err.print(f"[red]error:[/] {escape(str(e))}")
         raise typer.Exit(2)
     t = Table(title=f"options of strategy {s!r}, model {m!r} (presets: {', '.join(mspec.presets)}) and its task")
     for c in ("from", "option", "type", "default", "help"):
@@ -149,7 +150,8 @@ def cost(
     for r in rows:
         b = str(r["bytes_low"]) if r["exact"] else f"{r['bytes_low']} .. {r['bytes_high']}"
         g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
-        t.add_row(r["method"], r["strategy"], b, g, "yes" if r["exact"] else "bound", r["formula"], r["note"])
+        t.add_row(escape(r["method"]), escape(r["strategy"]), b, g, "yes" if r["exact"] else "bound",
+                  escape(r["formula"]), escape(r["note"]))
     out.print(t)
 
 
@@ -168,9 +170,9 @@ def models(
         for n in plugins.names("models"):
             try:
                 s = plugins.load("models", n)
-                t.add_row(n, s.task, ", ".join(s.presets), s.description)
+                t.add_row(escape(n), escape(s.task), escape(", ".join(s.presets)), escape(s.description))
             except UserError as e:
-                t.add_row(n, "-", "-", f"[red]{e}[/]")
+                t.add_row(escape(n), "-", "-", f"[red]{escape(str(e))}[/]")
         out.print(t)
         return
     spec = plugins.load("models", name)
@@ -211,8 +213,8 @@ def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
     for c in ("group", "name", "distribution", "version", "status"):
         t.add_column(c)
     for r in rows:
-        t.add_row(r.group, r.name, r.distribution, r.version,
-                  f"[red]error: {r.error}[/]" if r.error else r.description)
+        t.add_row(r.group, escape(r.name), escape(r.distribution), escape(r.version),
+                  f"[red]error: {escape(r.error)}[/]" if r.error else escape(r.description))
     out.print(t)
 
 
@@ -235,7 +237,7 @@ def main() -> None:
     try:
         app(standalone_mode=False)
     except UserError as e:
-        err.print(f"[red]error:[/] {e}", highlight=False, soft_wrap=True)
+        err.print(f"[red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
         sys.exit(e.exit_code)
     except typer.Exit as e:
         sys.exit(e.exit_code)
@@ -247,7 +249,7 @@ def main() -> None:
         sys.exit(130)
     except typer.TyperException as e:  # usage errors (bad option value, missing argument): one line, exit 2
         msg = e.format_message() if hasattr(e, "format_message") else str(e)
-        err.print(f"[red]error:[/] {' '.join(msg.split())}", highlight=False, soft_wrap=True)
+        err.print(f"[red]error:[/] {escape(' '.join(msg.split()))}", highlight=False, soft_wrap=True)
         sys.exit(getattr(e, "exit_code", 2) or 2)
 
 

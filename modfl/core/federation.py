@@ -77,7 +77,8 @@ class Federation:
             partition=partition, module_bytes=module_bytes, key_bytes=key_bytes, key_module=self.key_module,
             num_clients=task.num_clients,
             client_samples={c: len(task.client_dataset(c)) for c in self.client_ids},
-            rounds=rounds, local_epochs=local_epochs, seed=seed)
+            rounds=rounds, local_epochs=local_epochs, seed=seed,
+            key_shapes={k: tuple(global_state[k].shape) for k in self.key_module})
         strategy.setup(self.ctx)
         self.ledger = CommLedger(self.key_module)
         self.state = RunState(compute_s={c: 0.0 for c in self.client_ids})
@@ -157,7 +158,7 @@ class Federation:
             for c in clients:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
         work = PhaseWork(r, pi, phase.name, clients, down, tuple(phase.train), phase.train_keys, up_keys,
-                         phase.local_epochs)
+                         phase.local_epochs, phase.upload_values)
         acc = None
         if up_keys:
             groups: dict[str, list[str]] = {}
@@ -172,7 +173,12 @@ class Federation:
                 raise RuntimeError(f"transport returned an unexpected reply from client {reply.client_id}")
             seen.append(reply.client_id)
             if acc is not None:
-                acc.add(reply.client_id, reply.num_samples, reply.update)
+                upd = reply.update
+                if phase.upload_values:
+                    # the update against the server's copy, so mean and spread are taken about one common base
+                    upd = {k: (v - self.global_state[k]) if k in self.global_state and
+                           v.shape == self.global_state[k].shape else v for k, v in upd.items()}
+                acc.add(reply.client_id, reply.num_samples, upd)
                 bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id, reply.update)
             self.state.compute_s[reply.client_id] = self.state.compute_s.get(reply.client_id, 0.0) + reply.seconds
             client_metrics[reply.client_id] = dict(reply.metrics, seconds=reply.seconds, samples=reply.num_samples)

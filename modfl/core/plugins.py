@@ -82,8 +82,9 @@ def _autoload_disabled() -> bool:
     return os.environ.get("MODFL_DISABLE_PLUGIN_AUTOLOAD", "").strip() not in ("", "0", "false", "no")
 
 
-def discover(kind: str) -> dict[str, PluginInfo]:
-    """Entry points of one group, by name, without importing anything. Built-ins win name clashes."""
+def discover(kind: str, shadowed: list[PluginInfo] | None = None) -> dict[str, PluginInfo]:
+    """Entry points of one group, by name, without importing anything. Built-ins win name clashes; the losers are
+    appended to `shadowed` when a list is given (so `modfl plugins` can show them)."""
     group = GROUPS[kind]
     found: dict[str, PluginInfo] = {}
     for ep in metadata.entry_points(group=group):
@@ -93,11 +94,17 @@ def discover(kind: str) -> dict[str, PluginInfo]:
             continue
         info = PluginInfo(kind, ep.name, ep.value, dist, version, entry_point=ep)
         prev = found.get(ep.name)
+        if prev is not None and (prev.distribution, prev.value) == (dist, ep.value):
+            continue                       # the same distribution seen twice on sys.path
         if prev is not None:
-            if prev.distribution == BUILTIN_DIST:
+            loser = info if prev.distribution == BUILTIN_DIST else prev
+            loser.error = (f"shadowed by the built-in {kind[:-1] if kind != 'strategies' else 'strategy'} "
+                           f"of the same name" if BUILTIN_DIST in (dist, prev.distribution)
+                           else f"name clash with {dist if loser is prev else prev.distribution}")
+            if shadowed is not None:
+                shadowed.append(loser)
+            if loser is info:
                 continue
-            if dist != BUILTIN_DIST:
-                info.error = f"name clash with {prev.distribution}"
         found[ep.name] = info
     return dict(sorted(found.items()))
 
@@ -140,7 +147,8 @@ def inspect_all() -> list[PluginInfo]:
     """Every plugin of every group, each loaded so its error (if any) can be reported."""
     rows = []
     for kind in GROUPS:
-        for name, info in discover(kind).items():
+        shadowed: list[PluginInfo] = []
+        for name, info in discover(kind, shadowed).items():
             if info.error is None:
                 try:
                     spec = load(kind, name)
@@ -148,4 +156,5 @@ def inspect_all() -> list[PluginInfo]:
                 except PluginError as e:
                     info.error = str(e).split(": ", 1)[-1] if "failed to load" in str(e) else str(e)
             rows.append(info)
+        rows.extend(shadowed)
     return rows

@@ -43,6 +43,9 @@ class Phase:
     upload_keys: tuple[str, ...] | None = None
     broadcast_keys: tuple[str, ...] | None = None
     train_keys: tuple[str, ...] | None = None
+    # clients upload their tensors' values and the server forms dw_c = w_c - w (its own copy): needed when the clients'
+    # copies of an uploaded key no longer share one base (FedLAMA's layers that stayed local for several rounds)
+    upload_values: bool = False
 
 
 @dataclass
@@ -73,6 +76,7 @@ class StrategyContext:
     rounds: int
     local_epochs: int
     seed: int
+    key_shapes: Mapping[str, tuple[int, ...]] = field(default_factory=dict)   # travelling key -> tensor shape
 
     @property
     def modules(self) -> tuple[str, ...]:

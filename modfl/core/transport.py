@@ -37,6 +37,7 @@ class PhaseWork:
     train_keys: tuple[str, ...] | None
     upload_keys: tuple[str, ...]
     local_epochs: int
+    upload_values: bool = False               # reply carries values of upload_keys, not updates
 
 
 @dataclass
@@ -102,7 +103,8 @@ class ClientRunner:
         # the client keeps everything it trained (and its own integer buffers) as its local state
         for k, v in after.items():
             self.state[k].copy_(v)
-        upd = delta(after, before, w.upload_keys)
+        upd = ({k: self.state[k].clone() for k in w.upload_keys} if w.upload_values
+               else delta(after, before, w.upload_keys))
         m = dict(stats.metrics)
         m["loss"] = stats.mean_loss
         m["steps"] = stats.steps

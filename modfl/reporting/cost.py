@@ -47,7 +47,7 @@ def context_for(model_name: str | None, preset: str | None, clients: int, rounds
         module_bytes[key_module[k]] += b
     return StrategyContext(partition=part, module_bytes=module_bytes, key_bytes=key_bytes, key_module=key_module,
                            num_clients=clients, client_samples={c: 1 for c in range(clients)}, rounds=rounds,
-                           local_epochs=1, seed=0)
+                           local_epochs=1, seed=0, key_shapes={k: tuple(state[k].shape) for k in key_module})
 
 
 def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None) -> list[dict]:
