@@ -59,7 +59,6 @@ def bench_generation(args) -> Path:
 
 
 def bench_loader(root: Path, args) -> None:
-    import numpy as np
     import torch
 
     from modfl.grasp.reader import GraspNetFrames
@@ -88,7 +87,7 @@ def bench_loader(root: Path, args) -> None:
         train_rate = steps * 2 / (time.perf_counter() - t)
         print(f"loader @ {n_points} pts: {load_rate:6.1f} samples/s (1 process); EconomicGrasp '{preset}' train "
               f"(fwd+bwd, B=2): {train_rate:5.2f} samples/s; loader/train ratio {load_rate / train_rate:6.1f}x")
-        del samples, np
+        del samples
 
 
 def main() -> None:

@@ -101,11 +101,18 @@ def test_scene_collisions_contain_self_collisions_and_economic_labels_follow(roo
     col = load_npz(layout.collision_label_path(root, 0))
     eco = load_npz(layout.economic_label_path(root, 0))
     assert sorted(col) == [f"arr_{i}" for i in range(len(ids))]
+    free_total = 0
     for i, oid in enumerate(ids):
         lab = load_npz(layout.object_label_path(root, oid))
-        assert col[f"arr_{i}"].shape == lab["scores"].shape
-        assert (col[f"arr_{i}"] | ~lab["collision"]).all()  # self-collision implies scene collision
-    # every kept economic point has a collision-free grasp with 0 < mu <= 0.4 in the scene
+        c = col[f"arr_{i}"]
+        assert c.shape == lab["scores"].shape
+        assert (c | ~lab["collision"]).all()  # self-collision implies scene collision
+        assert c[lab["scores"] <= 0].all()  # unchecked, non-antipodal grasps count as colliding
+        free_total += int((~c).sum())
+        # the economic file keeps exactly the label points with a collision-free grasp of 0 < mu <= 0.4
+        good = ((lab["scores"] > 0) & (lab["scores"] <= 0.4) & ~c).reshape(len(c), -1).any(axis=1)
+        np.testing.assert_array_equal(eco["points"][eco["pointid"] == i], lab["points"][good])
+    assert free_total > 0  # some antipodal grasps survive the clutter and the table
     assert eco["points"].shape[0] == eco["pointid"].shape[0] > 0
     assert eco["scores"].max() <= 10 and eco["widths"].max() <= 100
     assert eco["topview"].dtype == np.uint16 and eco["rotations"].dtype == np.uint8

@@ -25,7 +25,7 @@ from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import backproject, workspace_mask
 
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
 SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 
@@ -123,22 +123,11 @@ _LABEL_CACHE: dict[tuple, dict] = {}
 
 
 def _library_object(p: SynthParams, obj_id: int):
-    from modfl.grasp.synth.library import LibraryObject, make_mesh, resting_poses, signed_volume, SEEN_KINDS, NOVEL_KINDS
+    from modfl.grasp.synth.library import LibrarySpec, build_object
 
     key = (p.seed, p.n_seen, p.n_similar, p.n_novel, obj_id)
     if key not in _OBJ_CACHE:
-        if obj_id < p.n_seen:
-            family, kind = "seen", SEEN_KINDS[obj_id % len(SEEN_KINDS)]
-        elif obj_id < p.n_seen + p.n_similar:
-            family, kind = "similar", SEEN_KINDS[(obj_id - p.n_seen) % len(SEEN_KINDS)]
-        else:
-            family, kind = "novel", NOVEL_KINDS[(obj_id - p.n_seen - p.n_similar) % len(NOVEL_KINDS)]
-        rng = np.random.default_rng([p.seed, 7, obj_id])
-        v, f = make_mesh(kind, rng)
-        if signed_volume(v, f) < 0:
-            f = f[:, ::-1].copy()
-        R, h, w = resting_poses(v, f)
-        _OBJ_CACHE[key] = LibraryObject(obj_id, kind, family, v, f, R, h, w)
+        _OBJ_CACHE[key] = build_object(LibrarySpec(p.n_seen, p.n_similar, p.n_novel, p.seed), obj_id)
     return _OBJ_CACHE[key]
 
 
@@ -268,7 +257,9 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
         others = [c for j, c in enumerate(posed_clouds) if j != i]
         cloud = np.concatenate(others) if others else np.zeros((0, 3))
         hit = gripper_collisions(pts_t, rot_t, cand, lab["width"], cloud, table_height=0.0)
-        collisions.append(lab["selfcol"] | hit)
+        # Grasps that are not antipodal (mu = -1) are never checked: mark them colliding ("not a usable
+        # grasp"), which every consumer treats the same as invalid and which deflates ~9x better.
+        collisions.append(lab["selfcol"] | hit | ~(lab["mu"] > 0))
     save_npz(layout.collision_label_path(root, scene_id), {f"arr_{i}": c for i, c in enumerate(collisions)})
     eco = economic_labels([l["points"] for l in labels], [l["mu"] for l in labels], [l["width"] for l in labels], collisions)
     save_npz(layout.economic_label_path(root, scene_id), eco)
@@ -424,7 +415,14 @@ def prepare_synthetic(cache_dir: str | Path, preset: str = "default", procs: int
     if tmp.exists():
         shutil.rmtree(tmp)
     generate_root(tmp, p, procs=procs, progress=progress)
-    os.replace(tmp, root)
+    try:
+        os.replace(tmp, root)
+    except OSError:
+        # another process finished the same root first; theirs is byte-identical, keep it
+        m = read_manifest(root)
+        if m is None or m.get("key") != p.key():
+            raise
+        shutil.rmtree(tmp)
     return root
 
 

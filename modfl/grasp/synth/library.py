@@ -243,17 +243,26 @@ class LibrarySpec:
         return self.n_seen + self.n_similar + self.n_novel
 
 
+def object_plan(spec: LibrarySpec, obj_id: int) -> tuple[str, str]:
+    """(family, kind) of object `obj_id`: seen ids first, then similar, then novel; kinds cycle per family."""
+    if not 0 <= obj_id < spec.n_objects:
+        raise ValueError(f"object id {obj_id} outside the library (0..{spec.n_objects - 1})")
+    if obj_id < spec.n_seen:
+        return "seen", SEEN_KINDS[obj_id % len(SEEN_KINDS)]
+    if obj_id < spec.n_seen + spec.n_similar:
+        return "similar", SEEN_KINDS[(obj_id - spec.n_seen) % len(SEEN_KINDS)]
+    return "novel", NOVEL_KINDS[(obj_id - spec.n_seen - spec.n_similar) % len(NOVEL_KINDS)]
+
+
+def build_object(spec: LibrarySpec, obj_id: int) -> LibraryObject:
+    """One library object; each id has its own RNG stream, so objects can be built in any order or process."""
+    family, kind = object_plan(spec, obj_id)
+    v, f = make_mesh(kind, np.random.default_rng([spec.seed, 7, obj_id]))
+    if signed_volume(v, f) < 0:
+        f = f[:, ::-1].copy()
+    R, h, w = resting_poses(v, f)
+    return LibraryObject(obj_id, kind, family, v, f, R, h, w)
+
+
 def build_library(spec: LibrarySpec) -> list[LibraryObject]:
-    """Objects 0..n_seen-1 seen, then similar, then novel; kinds cycle so every family is covered."""
-    plan = [("seen", SEEN_KINDS[i % len(SEEN_KINDS)]) for i in range(spec.n_seen)]
-    plan += [("similar", SEEN_KINDS[i % len(SEEN_KINDS)]) for i in range(spec.n_similar)]
-    plan += [("novel", NOVEL_KINDS[i % len(NOVEL_KINDS)]) for i in range(spec.n_novel)]
-    out = []
-    for obj_id, (family, kind) in enumerate(plan):
-        rng = np.random.default_rng([spec.seed, 7, obj_id])
-        v, f = make_mesh(kind, rng)
-        if signed_volume(v, f) < 0:
-            f = f[:, ::-1].copy()
-        R, h, w = resting_poses(v, f)
-        out.append(LibraryObject(obj_id, kind, family, v, f, R, h, w))
-    return out
+    return [build_object(spec, i) for i in range(spec.n_objects)]
