@@ -13,8 +13,9 @@ generator writes):
     .venv/bin/python tools/graspnetapi_crosscheck.py --root ROOT --scenes 100,130,160 --out /tmp/xcheck
 
 For each prediction set (ground-truth grasps from the labels, the same perturbed 5 mm / 10°, random
-poses; see ``modfl.grasp.eval.sanity``) it writes a dump, scores it with modfl (project venv) and with
-graspnetAPI (a subprocess in the other venv), and prints per-scene AP / AP_0.8 / AP_0.4 side by side.
+poses; see ``modfl.grasp.eval.sanity``) it writes a dump, scores it with modfl (project venv; each
+contact backend of ``--contacts``, on the same root graspnetAPI reads) and with graspnetAPI (a
+subprocess in the other venv), and prints per-scene AP / AP_0.8 / AP_0.4 side by side.
 
 Two shims are applied to graspnetAPI inside that subprocess, nothing else:
 * ``np.int = int`` (and ``np.float``) before importing it: its Dex-Net SDF code uses aliases numpy removed;
@@ -120,7 +121,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/modfl_gapi_crosscheck"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sdf-jitter", type=float, default=0.0,
-                    help="metres of noise added to textured.sdf for graspnetAPI only (0: use the root as is)")
+                    help="metres of noise added to textured.sdf (a jittered copy of the root both evaluators read; 0: as is)")
+    ap.add_argument("--contacts", default="sdf,mesh", help="modfl contact backends to compare")
     args = ap.parse_args()
 
     from modfl.grasp.eval.dump import evaluate_scene
@@ -128,14 +130,17 @@ def main() -> None:
 
     scenes = [int(s) for s in args.scenes.split(",")]
     dirs = write_dumps(args.root, scenes, args.camera, args.n, args.out, args.seed)
-    loader = SceneLoader(args.root, args.camera)
     gapi_root = jittered_root(args.root, args.out, args.sdf_jitter, args.seed) if args.sdf_jitter > 0 else args.root
+    loader = SceneLoader(gapi_root, args.camera)
+    backends = args.contacts.split(",")
     frames = {s: len(loader.frame_ids(s)) for s in scenes}
     rows, report = [], {}
     for name in args.sets.split(","):
-        t0 = time.perf_counter()
-        ours = {s: evaluate_scene(loader, dirs[name], s, args.top_k) for s in scenes}
-        t_ours = time.perf_counter() - t0
+        ours, t_ours = {}, {}
+        for mode in backends:
+            t0 = time.perf_counter()
+            ours[mode] = {s: evaluate_scene(loader, dirs[name], s, args.top_k, contacts=mode) for s in scenes}
+            t_ours[mode] = time.perf_counter() - t0
         proc = subprocess.run(
             [args.gapi_python, "-c", GAPI_SCRIPT, str(gapi_root), str(dirs[name]), args.camera, str(args.top_k),
              json.dumps([[s, frames[s]] for s in scenes])],
@@ -149,19 +154,25 @@ def main() -> None:
         t_theirs = sum(v["seconds"] for v in theirs.values())
         report[name] = {"modfl_seconds": t_ours, "graspnetapi_seconds": t_theirs, "scenes": {}}
         for s in scenes:
-            a = summarize(ours[s].precision)
             b = summarize(np.asarray(theirs[str(s)]["acc"]))
-            report[name]["scenes"][s] = {"modfl": a, "graspnetapi": b, "frames": frames[s]}
-            rows.append((name, s, frames[s], a, b))
-        print(f"[{name}] modfl {t_ours:.1f} s, graspnetAPI {t_theirs:.1f} s", flush=True)
-    print(f"{'set':10} {'scene':>5} {'frames':>6} | {'AP':>13} {'AP0.8':>13} {'AP0.4':>13} | max|Δ|")
-    worst = 0.0
-    for name, s, f, a, b in rows:
+            entry = {"graspnetapi": b, "frames": frames[s]}
+            for mode in backends:
+                a = summarize(ours[mode][s].precision)
+                entry[f"modfl_{mode}"] = a
+                rows.append((name, mode, s, frames[s], a, b))
+            report[name]["scenes"][s] = entry
+        times = ", ".join(f"modfl/{m} {t:.1f} s" for m, t in t_ours.items())
+        print(f"[{name}] {times}, graspnetAPI {t_theirs:.1f} s", flush=True)
+    print(f"{'set':10} {'contacts':8} {'scene':>5} {'frames':>6} | {'AP':>13} {'AP0.8':>13} {'AP0.4':>13} | max|Δ|")
+    worst = {m: 0.0 for m in backends}
+    for name, mode, s, f, a, b in rows:
         d = max(abs(a[k] - b[k]) for k in a)
-        worst = max(worst, d)
+        worst[mode] = max(worst[mode], d)
         cells = " ".join(f"{a[k]:6.2f}/{b[k]:6.2f}" for k in ("ap", "ap_0.8", "ap_0.4"))
-        print(f"{name:10} {s:5d} {f:6d} | {cells} | {d:5.2f}")
-    print(f"(modfl/graspnetAPI) worst |ΔAP| over scenes and metrics: {worst:.2f}")
+        print(f"{name:10} {mode:8} {s:5d} {f:6d} | {cells} | {d:5.2f}")
+    for mode, w in worst.items():
+        print(f"(modfl {mode}/graspnetAPI) worst |ΔAP| over scenes and metrics: {w:.2f}")
+    report["worst_abs_delta"] = worst
     (args.out / "crosscheck.json").write_text(json.dumps(report, indent=2))
 
 

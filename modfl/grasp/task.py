@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 from torch import nn
 
 from modfl.core.params import Param
@@ -24,6 +23,7 @@ from modfl.core.plugins import TaskSpec
 from modfl.core.task import Task
 from modfl.errors import ConfigError
 from modfl.grasp.eval import SceneLoader, evaluate_frame
+from modfl.grasp.eval.predict import iter_predictions
 from modfl.grasp.partition import partition_scenes, scene_family_mix
 from modfl.grasp.reader import GraspNetFrames, list_scenes
 from modfl.grasp import layout
@@ -122,16 +122,9 @@ class GPDTask(Task):
         if self.eval_frames:
             idx = idx[: self.eval_frames]
         precisions = []
-        for i in range(0, len(idx), self.batch_size):
-            samples = [ds[j] for j in idx[i:i + self.batch_size]]
-            batch = {"point_clouds": torch.stack([torch.as_tensor(s["point_clouds"]) for s in samples])}
-            batch["point_clouds"] = batch["point_clouds"].to(next(model.parameters()).device)
-            with torch.no_grad():
-                grasps = model.predict(batch)
-            for s, g in zip(samples, grasps):
-                geo = self._loader.frame(int(s["scene_id"]), int(s["ann_id"]))
-                res = evaluate_frame(np.asarray(g, dtype=np.float32), geo, top_k=self.top_k)
-                precisions.append(res.precision)
+        for scene_id, ann_id, grasps in iter_predictions(model, ds, idx, self.batch_size):
+            res = evaluate_frame(grasps, self._loader.frame(scene_id, ann_id), top_k=self.top_k)
+            precisions.append(res.precision)
         p = np.stack(precisions)                        # (frames, top_k, 6 friction coefficients)
         ap_mu = p.mean(axis=(0, 1))                      # per mu in (0.2, 0.4, ..., 1.2)
         return {"AP": float(100 * p.mean()), "AP_0.8": float(100 * ap_mu[3]), "AP_0.4": float(100 * ap_mu[1]),

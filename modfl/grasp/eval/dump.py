@@ -55,6 +55,8 @@ class EvalReport:
     top_k: int
     table: str
     scenes: list[SceneResult]
+    contacts: str = "sdf"
+    info: dict = field(default_factory=dict)  # where the grasps came from (dump folder, checkpoint, ...)
 
     def group(self, name: str) -> list[SceneResult]:
         return self.scenes if name == "overall" else [s for s in self.scenes if s.split == name]
@@ -72,8 +74,12 @@ class EvalReport:
             "split": self.split,
             "top_k": self.top_k,
             "table": self.table,
+            "contacts": self.contacts,
             "friction_coefs": [float(c) for c in FRICTION_COEFS],
             "groups": {g: self.group_summary(g) for g in (*GROUPS, "overall")},
+            "scenes_scored": len(self.scenes),
+            "frames_scored": int(sum(len(s.frame_ids) for s in self.scenes)),
+            **self.info,
             "scenes": [s.summary() for s in self.scenes],
         }
 
@@ -101,11 +107,14 @@ def evaluate_scene(
     top_k: int = 50,
     table: str = "points",
     on_frame: Callable[[int, int, FrameResult], None] | None = None,
+    contacts: str = "sdf",
 ) -> SceneResult:
     precision, counts, frames = [], {}, loader.frame_ids(scene_id)
     for ann_id in frames:
         path = Path(dump_dir) / f"scene_{scene_id:04d}" / loader.camera / f"{ann_id:04d}.npy"
-        res = evaluate_frame(load_dump_frame(path), loader.frame(scene_id, ann_id), top_k, table=table, source=str(path))
+        res = evaluate_frame(
+            load_dump_frame(path), loader.frame(scene_id, ann_id), top_k, table=table, contacts=contacts, source=str(path)
+        )
         precision.append(res.precision)
         for k, v in res.counts.items():
             counts[k] = counts.get(k, 0) + v
@@ -122,6 +131,7 @@ def evaluate_dump(
     top_k: int = 50,
     table: str = "points",
     on_frame: Callable[[int, int, FrameResult], None] | None = None,
+    contacts: str = "sdf",
 ) -> EvalReport:
     """Score a graspnetAPI-style dump for the scenes of ``split`` present under ``root``."""
     dump_dir, root = Path(dump_dir), Path(root)
@@ -134,5 +144,6 @@ def evaluate_dump(
         ranges = ", ".join(f"{k} {r.start}-{r.stop - 1}" for k, r in SPLITS.items())
         raise DataError(f"{root}: holds no test scene of split {split!r} (scene ids: {ranges})")
     loader = SceneLoader(root, camera)
-    scenes = [evaluate_scene(loader, dump_dir, s, top_k, table, on_frame) for s in scene_ids]
-    return EvalReport(camera=camera, split=split, top_k=top_k, table=table, scenes=scenes)
+    scenes = [evaluate_scene(loader, dump_dir, s, top_k, table, on_frame, contacts) for s in scene_ids]
+    return EvalReport(camera=camera, split=split, top_k=top_k, table=table, scenes=scenes, contacts=contacts,
+                      info={"dump": str(dump_dir), "root": str(root)})

@@ -9,7 +9,9 @@ Steps (graspnetAPI order):
 5. collision/empty check with the gripper against all posed model points plus the table, cropped to
    the grasp's object bounding box ± 5 cm (``table="points"``: graspnetAPI's point grid;
    ``"plane"``: the analytic table plane; ``"none"``);
-6. min-friction score by force closure on the object's mesh for the grasps that pass; −1 otherwise;
+6. min-friction score by force closure for the grasps that pass, −1 otherwise; contacts come from
+   Dex-Net's march on the object's voxel SDF (``contacts="sdf"``, graspnetAPI's own procedure, the
+   default) or from exact raycasts on its mesh (``contacts="mesh"``);
 7. grasps ranked by confidence; P@k(μ) = #{i ≤ min(k, n): 0 < s_i ≤ μ} / k for k = 1..top_k.
 
 AP values are percentages (as in papers): AP = 100 · mean(precision), AP_μ = 100 · mean over k.
@@ -24,12 +26,13 @@ from scipy.spatial import cKDTree
 
 from modfl.errors import UserError
 from modfl.grasp.eval.scene import SceneGeometry
-from modfl.grasp.forceclosure import FRICTION_COEFS, grasp_min_friction
+from modfl.grasp.forceclosure import FRICTION_COEFS, min_friction_at
 from modfl.grasp.geometry import COL_SCORE, COL_WIDTH, split_grasp_array, validate_grasp_array
 from modfl.grasp.gripper import GRASPNET_GRIPPER, GripperModel, check_plane, check_points
 from modfl.grasp.nms import grasp_nms
 
 TABLE_MODES = ("points", "plane", "none")
+CONTACT_MODES = ("sdf", "mesh")
 CROP_MARGIN = 0.05
 
 
@@ -104,6 +107,7 @@ def evaluate_frame(
     *,
     per_object: int = 10,
     table: str = "points",
+    contacts: str = "sdf",
     max_width: float = 0.1,
     gripper: GripperModel = GRASPNET_GRIPPER,
     coefs: np.ndarray = FRICTION_COEFS,
@@ -114,6 +118,8 @@ def evaluate_frame(
         raise UserError(f"top_k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
     if table not in TABLE_MODES:
         raise UserError(f"table mode {table!r} is unknown; use one of {', '.join(TABLE_MODES)}")
+    if contacts not in CONTACT_MODES:
+        raise UserError(f"contact backend {contacts!r} is unknown; use sdf (graspnetAPI's) or mesh (exact raycasts)")
     if len(scene.objects) == 0:
         raise UserError(f"{scene.name}: the frame has no objects to evaluate against")
     g = validate_grasp_array(grasps, source or scene.name).copy()
@@ -166,11 +172,15 @@ def evaluate_frame(
             )
         ok = sel[~(collision[sel] | empty[sel])]
         if len(ok):
+            # graspnetAPI's Dex-Net grasp: centre t + depth·R[:, 0] moved by the float32 inverse of the
+            # (float32) pose, closing axis R[:, 1] rotated by the pose's transpose
             pose = scene.poses[i]
-            rot_obj = np.einsum("ji,gjk->gik", pose[:3, :3], f.rotation[ok])
-            trans_obj = (f.translation[ok] - pose[:3, 3]) @ pose[:3, :3]
-            min_friction[ok], _, _ = grasp_min_friction(
-                scene.objects[i].raycaster, rot_obj, trans_obj, f.width[ok], f.depth[ok], coefs
+            inv = np.linalg.inv(pose.astype(np.float32)).astype(np.float64)
+            centers = f.translation[ok] + f.depth[ok, None] * f.rotation[ok, :, 0]
+            centers = centers @ inv[:3, :3].T + inv[:3, 3]
+            axes = f.rotation[ok, :, 1] @ pose[:3, :3]
+            min_friction[ok], _, _ = min_friction_at(
+                scene.objects[i].contact_surface(contacts), centers, axes, f.width[ok], coefs
             )
 
     rank = np.argsort(-g[:, COL_SCORE], kind="stable")

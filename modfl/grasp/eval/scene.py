@@ -3,9 +3,12 @@
 This is deliberately separate from the training-sample reader: it reads only
 
 * ``models/%03d/nontextured.ply`` — its vertices, voxel-downsampled at 8 mm (graspnetAPI), give the
-  model points for object assignment and collision; its triangles (or ``textured.obj``'s, preferred,
-  as graspnetAPI builds its SDF from that file) give the surface for force-closure contacts;
-* ``scenes/scene_%04d/<camera>/annotations/%04d.xml`` (or ``meta/%04d.mat``) — object → camera poses;
+  model points for object assignment and collision; its triangles (or ``textured.obj``'s, preferred)
+  give the mesh for the raycast contact backend;
+* ``models/%03d/textured.sdf`` — the voxel SDF graspnetAPI marches for contacts (read on first use;
+  objects without one get an SDF computed from their mesh);
+* ``scenes/scene_%04d/<camera>/annotations/%04d.xml`` (or ``meta/%04d.mat``) — object → camera poses,
+  rounded to float32 as graspnetAPI's ``parse_posevector`` stores them;
 * ``camera_poses.npy`` and ``cam0_wrt_table.npy`` — where the table is in each frame.
 
 A coarse mesh (edges longer than two voxels, e.g. an 8-vertex box) has too few vertices to stand for
@@ -19,6 +22,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -41,12 +45,26 @@ class ObjectModel:
     points: np.ndarray  # (Ni, 3) voxelised model points
     vertices: np.ndarray  # (V, 3) mesh for contacts
     triangles: np.ndarray  # (T, 3)
+    sdf_path: Optional[Path] = None  # textured.sdf, the grid graspnetAPI finds contacts on
 
     @cached_property
     def raycaster(self):
         from modfl.grasp.forceclosure import make_raycasting_scene
 
         return make_raycasting_scene((self.vertices, self.triangles))
+
+    @cached_property
+    def sdf(self):
+        """The object's :class:`~modfl.grasp.sdf.SignedDistanceGrid` (from ``sdf_path``, else from the mesh)."""
+        from modfl.grasp.sdf import SignedDistanceGrid
+
+        if self.sdf_path is not None:
+            return SignedDistanceGrid.from_file(self.sdf_path)
+        return SignedDistanceGrid.from_mesh(self.vertices, self.triangles)
+
+    def contact_surface(self, contacts: str):
+        """What :func:`modfl.grasp.forceclosure.find_contacts` marches: the SDF ("sdf") or the mesh ("mesh")."""
+        return self.sdf if contacts == "sdf" else self.raycaster
 
 
 @dataclass
@@ -144,7 +162,14 @@ def load_object_model(root: Path, obj_id: int, voxel: float = VOXEL_SIZE) -> Obj
         edges = vertices[triangles] - vertices[np.roll(triangles, 1, axis=1)]
         if np.linalg.norm(edges, axis=2).max() > 2 * voxel:
             points = np.concatenate([vertices, sample_surface(vertices, triangles, voxel / 2, seed=obj_id)])
-    return ObjectModel(obj_id=obj_id, points=voxel_downsample(points, voxel), vertices=surf_v, triangles=surf_t)
+    sdf = folder / "textured.sdf"
+    return ObjectModel(
+        obj_id=obj_id,
+        points=voxel_downsample(points, voxel),
+        vertices=surf_v,
+        triangles=surf_t,
+        sdf_path=sdf if sdf.is_file() else None,
+    )
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -263,6 +288,8 @@ class SceneLoader:
     def frame(self, scene_id: int, ann_id: int, scene_obj_ids: list[int] | None = None) -> SceneGeometry:
         """Geometry of one frame. ``scene_obj_ids`` fixes the object set (graspnetAPI takes it from frame 0)."""
         ids, poses = self.poses(scene_id, ann_id)
+        # graspnetAPI keeps object poses in float32; the same rounding keeps boundary cases identical
+        poses = poses.astype(np.float32).astype(np.float64)
         if scene_obj_ids is not None and sorted(ids) != sorted(scene_obj_ids):
             raise DataError(
                 f"{self.camera_dir(scene_id)}: frame {ann_id} annotates objects {ids}, frame 0 has {scene_obj_ids}"
