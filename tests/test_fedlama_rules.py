@@ -9,7 +9,7 @@ from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.partition import ModulePartition
 from modfl.core.strategy import PhaseResult, StrategyContext
 from modfl.errors import ConfigError
-from modfl.strategies.fedlama import (ENGINE_UPLOADS_VALUES, FedLAMA, adjusts_after, assign_intervals, first_adjustment, is_weight_like,
+from modfl.strategies.fedlama import (FedLAMA, adjusts_after, assign_intervals, first_adjustment, is_weight_like,
                                       layer_discrepancy, spread_from_moments, sync_set)
 
 
@@ -209,7 +209,6 @@ def test_contract_kit_before_relaxation_clients_stay_in_sync():
     check_strategy_plugin(PLUGIN, {"clients_per_round": 2}, rounds=4, strict_sync=True)
 
 
-@pytest.mark.skipif(not ENGINE_UPLOADS_VALUES, reason="relaxation needs Phase.upload_values (docs/fedlama.md)")
 @pytest.mark.parametrize("params", [{"warmup_rounds": 0}, {"warmup_rounds": 1, "granularity": "module",
                                                          "clients_per_round": 3, "weighted": True}])
 def test_contract_kit_with_relaxed_layers(params):

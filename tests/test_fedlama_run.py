@@ -10,15 +10,11 @@ import pytest
 import torch
 
 from modfl.core.statedict import states_equal
-from modfl.errors import ConfigError
 from modfl.session import resolve_config, resume_run, start_run
-from modfl.strategies.fedlama import ENGINE_UPLOADS_VALUES, sync_set
+from modfl.strategies.fedlama import sync_set
 
 from fedutil import toy_federation
 
-needs_values = pytest.mark.skipif(
-    not ENGINE_UPLOADS_VALUES,
-    reason="the engine lacks Phase.upload_values (docs/fedlama.md): relaxed layers cannot be averaged yet")
 
 
 def _fedlama(clients=3, rounds=3, **extra):
@@ -75,7 +71,6 @@ def test_before_the_first_adjustment_every_layer_syncs_like_unweighted_fedavg():
                                    rtol=1e-6, atol=1e-8)
 
 
-@needs_values
 def test_unsynced_layers_stay_local_and_synced_layers_are_equal():
     asm = _fedlama(rounds=3)          # adjustment after round 2; round 3 syncs only the k = 1 layers
     fed, strat = asm.federation, asm.strategy
@@ -98,7 +93,6 @@ def test_unsynced_layers_stay_local_and_synced_layers_are_equal():
     assert {r.module for r in fed.ledger.rows if r.round == 2} <= {fed.key_module[k] for k in synced_keys}
 
 
-@needs_values
 def test_relaxed_layers_average_the_clients_drifted_copies():
     asm = _fedlama(rounds=4)
     fed, strat = asm.federation, asm.strategy
@@ -117,7 +111,6 @@ def test_relaxed_layers_average_the_clients_drifted_copies():
         assert strat.d_eff[i] == pytest.approx(spread / steps / xs[0].numel(), rel=1e-3)
 
 
-@needs_values
 def test_ledger_equals_closed_form_sum_of_layer_syncs():
     asm = _fedlama(clients=3, rounds=7, warmup_rounds=2, phi=2)
     fed, strat = asm.federation, asm.strategy
@@ -144,7 +137,6 @@ def test_ledger_equals_closed_form_sum_of_layer_syncs():
     assert not est.exact and est.low <= s["bytes_total"] <= est.high
 
 
-@needs_values
 def test_module_granularity_keeps_whole_modules_local():
     asm = _fedlama(rounds=3, granularity="module")
     fed, strat = asm.federation, asm.strategy
@@ -156,7 +148,6 @@ def test_module_granularity_keeps_whole_modules_local():
     assert round3 == set(fed.ctx.modules) - set(relaxed)
 
 
-@needs_values
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     flags = {"strategy": "fedlama", "model": "toy", "clients": 3, "rounds": 5, "seed": 3, "eval_every": 0,
              "out": str(tmp_path)}
@@ -197,13 +188,6 @@ def test_sampled_cohorts_stay_fixed_within_a_block_and_newcomers_catch_up():
         fresh = cohorts[2 * b] - cohorts[2 * b - 1]
         partial_change = fresh and fresh != cohorts[2 * b]
         assert ((2 * b, "catchup") in phases) == bool(partial_change)
-
-
-@pytest.mark.skipif(ENGINE_UPLOADS_VALUES, reason="the engine supports FedLAMA's value uploads")
-def test_without_engine_support_relaxation_is_refused_clearly():
-    asm = _fedlama(rounds=3)
-    with pytest.raises(ConfigError, match="upload_values"):
-        asm.federation.run()
 
 
 # -- CLI ------------------------------------------------------------------------------------------------------------------

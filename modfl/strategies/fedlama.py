@@ -29,7 +29,6 @@ they are never averaged (the official FedLAMA solver).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -42,10 +41,6 @@ from modfl.core.plugins import StrategySpec
 from modfl.core.seeding import derive_seed
 from modfl.core.strategy import CostEstimate, Phase, PhaseResult, Strategy, StrategyContext
 from modfl.errors import ConfigError
-
-#: The engine can take uploads of tensor values (the server subtracts its own copy). FedLAMA needs it: after a relaxed
-#: interval the clients' copies of a layer have drifted apart, so "value at phase start" is no common base for updates.
-ENGINE_UPLOADS_VALUES = "upload_values" in {f.name for f in dataclasses.fields(Phase)}
 
 NORM_STATISTICS = ("running_mean", "running_var")
 
@@ -239,18 +234,7 @@ class FedLAMA(Strategy):
         rng = np.random.default_rng(derive_seed(self.ctx.seed, "fedlama-cohort", block))
         return sorted(int(c) for c in rng.choice(n, size=m, replace=False))
 
-    def _engine_check(self) -> None:
-        if ENGINE_UPLOADS_VALUES or self.ctx.rounds <= first_adjustment(self.phi, self.warmup_rounds):
-            return
-        raise ConfigError(
-            "fedlama: this modfl engine sends client updates relative to the phase start, but a relaxed layer's "
-            "copies drift apart on the clients, so FedLAMA needs Phase.upload_values (see docs/fedlama.md); until the "
-            f"engine has it, run at most {first_adjustment(self.phi, self.warmup_rounds)} rounds "
-            "(before the first interval adjustment)")
-
     def begin_round(self, r: int) -> Phase:
-        if r == 0:
-            self._engine_check()
         if r % self.phi == 0:
             self.cohort = self._cohort_for_block(r // self.phi)
             # the previous block ended with every layer synced: only clients outside its cohort hold a stale model
@@ -264,11 +248,12 @@ class FedLAMA(Strategy):
 
     def _sync_phase(self, r: int, download_all: bool) -> Phase:
         keys = self.sync_keys(sync_set(r + 1, self.intervals))
-        extra = {"upload_values": True} if ENGINE_UPLOADS_VALUES else {}
+        # clients send values, not updates: a relaxed layer's copies drifted apart on the clients, so the phase start
+        # is no common base; the server forms x_c - w against its own copy (docs/fedlama.md)
         return Phase("sync", train=self.ctx.modules, upload=(), upload_keys=keys, broadcast_keys=keys,
                      download=self.ctx.modules if download_all else (), local_epochs=self.tau_prime,
                      clients=None if len(self.cohort) == self.ctx.num_clients else tuple(self.cohort),
-                     weighting="samples" if self.weighted else "uniform", similarity=False, **extra)
+                     weighting="samples" if self.weighted else "uniform", similarity=False, upload_values=True)
 
     def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None:
         if phase.name == "catchup":
