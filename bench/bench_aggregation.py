@@ -22,19 +22,21 @@ SIZES = {"backbone": 3_191_658 - 1_539 - 416_556 - 601_142 - 84_185, "graspable"
          "cy_group": 601_142, "grasp_head": 84_185}
 
 
-def best(fn, repeats):
-    ts = []
+def interleaved_best(fns, repeats):
+    """Best-of-repeats seconds for each function, run round-robin so load changes hit all of them alike."""
+    best = [float("inf")] * len(fns)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return min(ts)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--clients", type=int, default=20)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     a = ap.parse_args()
     g = torch.Generator().manual_seed(0)
     updates = [{m: torch.randn(n, generator=g) for m, n in SIZES.items()} for _ in range(a.clients)]
@@ -64,29 +66,35 @@ def main():
             np.add(acc, x, out=acc)
         return acc
 
-    t_np = best(numpy_sum, a.repeats)
-    t_sim = best(modfl_agg, a.repeats)
-    t_mean = best(modfl_mean_only, a.repeats)
+    fns = [numpy_sum, modfl_agg, modfl_mean_only]
+    flower = _flower(updates, samples)
+    if flower is not None:
+        fns.append(flower)
+    times = interleaved_best(fns, a.repeats)
+    t_np, t_sim, t_mean = times[:3]
     gb = a.clients * total * 4 / 1e9
     print(f"clients={a.clients} params={total:,} bytes/agg={gb:.3f} GB  torch threads={torch.get_num_threads()}")
     print(f"numpy sum (baseline)          {t_np * 1e3:8.1f} ms  {gb / t_np:6.2f} GB/s")
     print(f"modfl mean + S_m              {t_sim * 1e3:8.1f} ms  {gb / t_sim:6.2f} GB/s  ratio vs numpy {t_np / t_sim:.2f}x")
     print(f"modfl mean only               {t_mean * 1e3:8.1f} ms  {gb / t_mean:6.2f} GB/s  ratio vs numpy {t_np / t_mean:.2f}x")
-    try:
-        from flwr.app import Array, ArrayRecord, RecordDict
-        from flwr.serverapp.strategy.strategy_utils import aggregate_arrayrecords
-    except Exception as e:  # flwr is optional: pip install 'modfl[flower]'
-        print(f"flwr not available ({type(e).__name__}); skipping the Flower comparison")
+    if flower is None:
+        print("flwr not available; skipping the Flower comparison (pip install 'modfl[flower]')")
         return
-    records = []
-    for c, u in enumerate(updates):
-        rd = RecordDict({"arrays": ArrayRecord({m: Array(u[m].numpy()) for m in SIZES}),
-                         "metrics": __import__("flwr.app", fromlist=["MetricRecord"]).MetricRecord(
-                             {"num-examples": samples[c]})})
-        records.append(rd)
-    t_fl = best(lambda: aggregate_arrayrecords(records, "num-examples"), a.repeats)
+    t_fl = times[3]
     print(f"flwr aggregate_arrayrecords   {t_fl * 1e3:8.1f} ms  {gb / t_fl:6.2f} GB/s  "
           f"modfl (with S_m) speed-up vs flwr {t_fl / t_sim:.2f}x")
+
+
+def _flower(updates, samples):
+    """Flower's weighted mean over the same updates, or None when flwr is not installed."""
+    try:
+        from flwr.app import Array, ArrayRecord, MetricRecord, RecordDict
+        from flwr.serverapp.strategy.strategy_utils import aggregate_arrayrecords
+    except Exception:
+        return None
+    records = [RecordDict({"arrays": ArrayRecord({m: Array(t.numpy()) for m, t in u.items()}),
+                           "metrics": MetricRecord({"num-examples": samples[c]})}) for c, u in enumerate(updates)]
+    return lambda: aggregate_arrayrecords(records, "num-examples")
 
 
 if __name__ == "__main__":

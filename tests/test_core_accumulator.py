@@ -64,6 +64,7 @@ def test_zero_global_update_gives_zero_similarity():
 
 
 def test_buffers_do_not_grow_with_clients_and_updates_are_not_retained():
+    from modfl.core.accumulator import BLOCK
     shapes = {"w": (1000,), "v": (10, 10)}
     sizes = []
     for n in (2, 20):
@@ -74,10 +75,31 @@ def test_buffers_do_not_grow_with_clients_and_updates_are_not_retained():
             refs.append(weakref.ref(u["w"]))
             acc.add(c, 1, u)
             del u
+            alive = sum(r() is not None for r in refs)
+            assert alive == acc.pending <= BLOCK, "accumulator holds more client updates than one block"
+        acc.finalize()
         assert all(r() is None for r in refs), "accumulator kept a reference to a client update"
         bufs = acc.buffers()
         sizes.append((len(bufs), sum(b.numel() for b in bufs)))
-    assert sizes[0] == sizes[1] == (4, 2 * (1000 + 100))
+    # after finalize the unit-vector sum is released; before, A and U are the only model-sized buffers
+    assert sizes[0] == sizes[1] == (2, 1000 + 100)
+
+
+def test_two_model_sized_buffers_while_streaming():
+    acc = acc_for({"m": ["w"]}, {"w": (500,)})
+    for c in range(9):
+        acc.add(c, 1, {"w": torch.randn(500)})
+        assert [b.numel() for b in acc.buffers()] == [500, 500]
+
+
+def test_rejected_update_leaves_the_sums_untouched():
+    acc = acc_for({"m": ["w"]}, {"w": (2,)})
+    acc.add(0, 1, {"w": torch.tensor([1.0, 1.0])})
+    with pytest.raises(UpdateRejected):
+        acc.add(1, 1, {"w": torch.tensor([float("inf"), 1.0])})
+    acc.add(2, 1, {"w": torch.tensor([3.0, 1.0])})
+    res = acc.finalize()
+    assert res.update["w"].tolist() == [2.0, 1.0] and res.participants == (0, 2)
 
 
 def test_rejects_out_of_order_bad_shapes_and_nonfinite():

@@ -32,6 +32,11 @@ import torch
 from modfl.errors import UserError
 
 
+#: updates folded into the sums per pass, and the slice length of that pass (256 KiB of float32 per update)
+BLOCK = 8
+CHUNK = 1 << 16
+
+
 class UpdateRejected(UserError):
     """A client update does not match what the phase asked for (keys, shapes, dtype, finiteness)."""
 
@@ -67,6 +72,8 @@ class UpdateAccumulator:
         self._sqw = {k: 0.0 for k in self.keys}
         self._sq = {k: 0.0 for k in self.keys}
         self._weights: dict[int, float] = {}
+        self._pending: list[tuple[float, dict[str, float], Mapping[str, torch.Tensor]]] = []
+        self._acc_dtype = acc_dtype
         self._last_id = -1
         self._done = False
 
@@ -76,11 +83,17 @@ class UpdateAccumulator:
         return list(self._acc.values()) + list(self._unit.values())
 
     @property
+    def pending(self) -> int:
+        """Updates held until the next block flush (at most BLOCK, whatever the number of clients)."""
+        return len(self._pending)
+
+    @property
     def count(self) -> int:
         return len(self._weights)
 
     # -- streaming -----------------------------------------------------------------------------------------------------
     def add(self, client_id: int, num_samples: int, update: Mapping[str, torch.Tensor]) -> None:
+        """Validate one update now; fold it into the sums with the next block (BLOCK updates per pass)."""
         if self._done:
             raise RuntimeError("accumulator already finalised")
         if client_id <= self._last_id:
@@ -88,26 +101,55 @@ class UpdateAccumulator:
         self._check(client_id, num_samples, update)
         a = float(num_samples) if self.weighting == "samples" else 1.0
         # one pass per tensor gives its norm, which doubles as the finiteness check (a NaN/Inf anywhere, or a
-        # magnitude so large that the squares overflow, makes the norm non-finite)
+        # magnitude so large that the squares overflow, makes the norm non-finite); it runs before anything is
+        # accumulated, so a rejected update leaves the sums untouched
+        norms = torch.stack(torch._foreach_norm([update[k] for k in self.keys])).tolist() if self.keys else []
         sq: dict[str, float] = {}
-        for k in self.keys:
-            nk = float(torch.linalg.vector_norm(update[k]))
+        for k, nk in zip(self.keys, norms):
             if not math.isfinite(nk):
                 raise UpdateRejected(f"client {client_id}: tensor {k} contains NaN/Inf or values too large to average")
             sq[k] = nk * nk
+        inv = {}
         for mod, ks in self.modules.items():
             for k in ks:
                 self._sqw[k] += a * sq[k]
                 self._sq[k] += sq[k]
             norm = math.sqrt(sum(sq[k] for k in ks))
-            inv = 1.0 / norm if norm > 0 else 0.0
-            for k in ks:
-                d = update[k]
-                self._acc[k].add_(d, alpha=a)
-                if self.similarity and inv:
-                    self._unit[k].add_(d, alpha=inv)
+            inv[mod] = 1.0 / norm if norm > 0 else 0.0
+        self._pending.append((a, inv, update))
         self._weights[client_id] = a
         self._last_id = client_id
+        if len(self._pending) == BLOCK:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Fold the pending updates into A and U in one pass over the accumulators.
+
+        The pass walks the accumulators in cache-sized slices; within a slice every pending update is added to A and
+        then, while its slice is still in cache, to U. So A and U are read and written once per block instead of once
+        per client, and each update is read from memory once: traffic per client drops from ~7 to ~2 + 4/BLOCK model
+        sizes (the norm pass, the update read, A and U amortised). Clients are still added in client-id order, so the
+        result is deterministic and, per element, the same sequence of float additions as the one-by-one form.
+        """
+        if not self._pending:
+            return
+        for mod, ks in self.modules.items():
+            coefs = [(a, inv[mod] if self.similarity else 0.0, u) for a, inv, u in self._pending]
+            for k in ks:
+                acc = self._acc[k].view(-1)
+                unit = self._unit[k].view(-1) if self.similarity else None
+                flat = [(a, s, u[k].reshape(-1)) for a, s, u in coefs]
+                n = acc.numel()
+                for i in range(0, n, CHUNK):
+                    j = min(n, i + CHUNK)
+                    a_ij = acc[i:j]
+                    u_ij = unit[i:j] if unit is not None else None
+                    for a, s, f in flat:
+                        d = f[i:j]                         # read from memory once, then hit in cache for U
+                        a_ij.add_(d, alpha=a)
+                        if s:
+                            u_ij.add_(d, alpha=s)
+        self._pending.clear()
 
     def _check(self, cid: int, num_samples: int, update: Mapping[str, torch.Tensor]) -> None:
         if not isinstance(num_samples, int) or num_samples <= 0:
@@ -127,6 +169,7 @@ class UpdateAccumulator:
     def finalize(self) -> AggregateResult:
         if not self._weights:
             raise RuntimeError("no client updates were added")
+        self._flush()
         self._done = True
         total = sum(self._weights.values())
         n = len(self._weights)
@@ -149,10 +192,9 @@ class UpdateAccumulator:
         )
 
 
-def _dot64(a: torch.Tensor, b: torch.Tensor, chunk: int = 1 << 18) -> float:
-    """a . b accumulated in float64, in cache-sized chunks (no model-sized temporary)."""
-    a, b = a.reshape(-1), b.reshape(-1)
-    return float(sum(torch.dot(a[i:i + chunk].double(), b[i:i + chunk].double()) for i in range(0, a.numel(), chunk)))
+def _dot64(a: torch.Tensor, b: torch.Tensor) -> float:
+    """a . b as a Python float (BLAS dot over the flat tensors; the sums across tensors are taken in float64)."""
+    return float(torch.dot(a.reshape(-1), b.reshape(-1)))
 
 
 def similarity_by_definition(updates: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float],
