@@ -224,12 +224,15 @@ def _mount_optional() -> None:
     for mod, name, help_ in (("modfl.grasp.data_cli", "data", "GraspNet-format data: check a root, synthesise one"),
                              ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation")):
         try:
-            sub = importlib.import_module(mod).app
+            module = importlib.import_module(mod)
         except ModuleNotFoundError as e:
             if e.name and e.name.startswith(mod.rsplit(".", 1)[0]):
                 continue
             raise
-        app.add_typer(sub, name=name, help=help_)
+        if hasattr(module, "command"):  # a single command: a positional argument cannot sit on a group
+            app.command(name=name, help=help_)(module.command)
+        else:
+            app.add_typer(module.app, name=name, help=help_)
 
 
 def main() -> None:

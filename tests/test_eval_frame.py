@@ -198,3 +198,14 @@ def test_no_grasps_and_bad_input(one_box):
     # widths above 0.1 are clipped to 0.1 and still succeed here
     res = evaluate_frame(grasp(width=0.3), one_box)
     assert res.grasps[0, 1] == pytest.approx(0.1) and res.min_friction[0] == 0.2
+
+
+def test_contact_backends(one_box):
+    # the perfect grasp closes on two parallel faces with both backends (the in-memory box gets an SDF
+    # computed from its mesh); an unknown backend is a user error
+    g = grasp()
+    for mode in ("sdf", "mesh"):
+        res = evaluate_frame(g, one_box, contacts=mode)
+        assert res.min_friction[0] == 0.2, mode
+    with pytest.raises(UserError, match="contact backend"):
+        evaluate_frame(g, one_box, contacts="voxels")

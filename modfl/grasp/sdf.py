@@ -193,6 +193,10 @@ class SignedDistanceGrid:
         )
         query = o3d.core.Tensor((origin + res * idx).astype(np.float32))
         sd = scene.compute_signed_distance(query).numpy().astype(np.float64)
+        # An exact SDF is exactly linear across flat faces, where Dex-Net's refinement rejects every contact
+        # (see the module docstring); scanned SDFs never are. 0.1 µm of fixed noise keeps flat faces graspable
+        # without moving the surface measurably.
+        sd += np.random.default_rng(0).normal(scale=1e-7, size=sd.shape)
         return cls(sd.reshape(tuple(dims)), origin, res)
 
 
