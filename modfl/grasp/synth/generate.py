@@ -25,7 +25,7 @@ from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import backproject, workspace_mask
 
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
 SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 

@@ -206,19 +206,19 @@ def resting_poses(v: np.ndarray, f: np.ndarray, max_poses: int = 12, cos_tol: fl
     for k, n in enumerate(centers):
         tris = hf[cluster == k]
         pts = hv[np.unique(tris)]
-        d = float(np.mean(pts @ n))
         R = _rotation_to_down(n)
         p2 = (pts @ R.T)[:, :2]
-        com2 = (R @ (-d * n))[:2] * 0 + np.zeros(2)  # origin projects to (0,0) in the rotated frame
+        com2 = np.zeros(2)  # R maps n to -z, so the origin (centre of mass) projects to (0,0) on the facet
         stable = False
         if len(p2) >= 3:
             try:
                 stable = Delaunay(p2).find_simplex(com2[None])[0] >= 0
-            except Exception:  # degenerate (collinear) facet polygons are never stable
+            except RuntimeError:  # QhullError: a degenerate (collinear) facet is never stable
                 stable = False
         if stable:
             rots.append(R)
-            heights.append(d)
+            # clustered facets are only nearly coplanar: rest on the support plane so nothing dips below z = 0
+            heights.append(float(np.max(v @ n)))
             weights.append(float(area[cluster == k].sum()))
     if not rots:  # fall back to the largest facet; a primitive always has one that is stable in practice
         n = centers[0]
