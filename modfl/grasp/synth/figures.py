@@ -67,7 +67,7 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     fig.colorbar(im, ax=ax[0], label="depth [m]", fraction=0.03)
     ax[0].set_title("depth (Kinect-like noise, holes = 0)")
     ax[1].imshow(seg, cmap="tab20", interpolation="nearest")
-    ax[1].set_title("label: 0 table, obj_id+1")
+    ax[1].set_title("label: obj_id+1 (0: table, background, no depth)")
     ax[2].imshow(rgb)
     ax[2].set_title("rgb (shaded, for completeness)")
     for a in ax:
