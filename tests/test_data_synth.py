@@ -123,3 +123,15 @@ def test_sdf_file_is_negative_inside(root):
     assert vals.ndim == 3 and dx > 0
     centre = np.round(-origin / dx).astype(int)  # the object frame's origin is the centre of mass
     assert vals[tuple(centre)] < 0 and vals[0, 0, 0] > 0
+
+
+def test_figures_render_headless(root, tmp_path):
+    from PIL import Image
+
+    from modfl.grasp.synth.figures import render_figures
+
+    out = render_figures(root, tmp_path, scene_id=0, n_grasps=3)
+    assert [p.name for p in out] == ["data_scene_depth.png", "data_scene_cloud.png", "data_scene_grasps.png"]
+    for p in out:
+        with Image.open(p) as im:
+            assert im.size[0] > 100 and im.size[1] > 100
