@@ -4,7 +4,8 @@ Scene: 6 boxes and cylinders (3–8 cm) on a table (graspnetAPI's 93,750-point t
 Predictions: grasps aimed at random model-surface points with jittered approach, angle, width and depth
 (a realistic mix of successes, collisions and misses).
 
-Printed ratios, all measured in this process:
+Both contact backends are timed (``sdf``: graspnetAPI's Dex-Net march on a voxel SDF, here computed from each
+mesh with 32 cells along its longest side; ``mesh``: exact raycasts). Printed ratios, all measured in this process:
 * vs a per-grasp loop: the same collision + force-closure stages called one grasp at a time
   (the structure of graspnetAPI's evaluator, without its SDF cost);
 * vs the reference: graspnetAPI spends ≈ 0.4 s per non-colliding grasp in Dex-Net force closure
@@ -24,6 +25,7 @@ import open3d as o3d
 from modfl.grasp.eval import ObjectModel, SceneGeometry, evaluate_frame
 from modfl.grasp.eval.frame import CROP_MARGIN
 from modfl.grasp.eval.scene import sample_surface, table_grid_points, voxel_downsample
+from modfl.grasp.eval.frame import CONTACT_MODES
 from modfl.grasp.forceclosure import grasp_min_friction
 from modfl.grasp.geometry import make_grasp_array, viewpoint_params_to_matrix
 from modfl.grasp.gripper import check_points
@@ -73,7 +75,7 @@ def predicted_grasps(scene: SceneGeometry, n: int, seed: int) -> np.ndarray:
     return make_grasp_array(rng.random(n), rng.uniform(0.04, 0.1, n), depth, rot, trans)
 
 
-def per_grasp_loop(scene: SceneGeometry, res) -> float:
+def per_grasp_loop(scene: SceneGeometry, res, contacts: str) -> float:
     """The collision + force-closure stages one grasp at a time, on the grasps the evaluator kept."""
     posed = scene.posed_points()
     models = np.concatenate(posed)
@@ -90,7 +92,8 @@ def per_grasp_loop(scene: SceneGeometry, res) -> float:
         chk = check_points(crop[hit], rot, trans, w, d)
         if not chk.failed[0]:
             pose = scene.poses[i]
-            grasp_min_friction(scene.objects[i].raycaster, pose[:3, :3].T @ rot, (trans - pose[:3, 3]) @ pose[:3, :3], w, d)
+            grasp_min_friction(scene.objects[i].contact_surface(contacts), pose[:3, :3].T @ rot,
+                               (trans - pose[:3, 3]) @ pose[:3, :3], w, d)
     return time.perf_counter() - t0
 
 
@@ -99,29 +102,31 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     scene = build_scene()
-    for o in scene.objects:
-        _ = o.raycaster  # built once per object, as the dump evaluator caches them
-    evaluate_frame(predicted_grasps(scene, 50, 99), scene)  # warm-up
-    print(f"{'N':>5} {'frame ms':>9} {'evaluated':>9} {'non-coll':>8} {'succ':>5} {'AP':>6} "
+    for o in scene.objects:  # built once per object, as the dump evaluator caches them
+        _ = o.raycaster, o.sdf
+    for mode in CONTACT_MODES:
+        evaluate_frame(predicted_grasps(scene, 50, 99), scene, contacts=mode)  # warm-up
+    print(f"{'N':>5} {'contacts':>8} {'frame ms':>9} {'evaluated':>9} {'non-coll':>8} {'succ':>5} {'AP':>6} "
           f"{'loop ms':>8} {'vs loop':>8} {'vs ref':>8}")
     for n in (50, 200, 1000):
-        times, loops = [], []
-        for r in range(args.repeats):
-            g = predicted_grasps(scene, n, seed=r)
-            t0 = time.perf_counter()
-            res = evaluate_frame(g, scene)
-            times.append(time.perf_counter() - t0)
-            loops.append(per_grasp_loop(scene, res))
-        t = float(np.median(times))
-        loop = float(np.median(loops))
-        non_colliding = int((~(res.collision | res.empty)).sum())
-        ref = REFERENCE_S_PER_GRASP * non_colliding
-        print(
-            f"{n:5d} {1e3 * t:9.1f} {len(res.min_friction):9d} {non_colliding:8d} {int((res.min_friction > 0).sum()):5d} "
-            f"{res.ap:6.1f} {1e3 * loop:8.1f} {loop / t:7.1f}x {ref / t:7.0f}x"
-        )
+        for mode in CONTACT_MODES:
+            times, loops = [], []
+            for r in range(args.repeats):
+                g = predicted_grasps(scene, n, seed=r)
+                t0 = time.perf_counter()
+                res = evaluate_frame(g, scene, contacts=mode)
+                times.append(time.perf_counter() - t0)
+                loops.append(per_grasp_loop(scene, res, mode))
+            t = float(np.median(times))
+            loop = float(np.median(loops))
+            non_colliding = int((~(res.collision | res.empty)).sum())
+            ref = REFERENCE_S_PER_GRASP * non_colliding
+            print(
+                f"{n:5d} {mode:>8} {1e3 * t:9.1f} {len(res.min_friction):9d} {non_colliding:8d} "
+                f"{int((res.min_friction > 0).sum()):5d} {res.ap:6.1f} {1e3 * loop:8.1f} {loop / t:7.1f}x {ref / t:7.0f}x"
+            )
     print("vs loop = per-grasp collision+force-closure loop time / full vectorised frame time; "
-          "vs ref = (0.4 s × non-colliding grasps) / frame time")
+          "vs ref = (0.4 s × non-colliding grasps) / frame time (last repeat's grasps)")
 
 
 if __name__ == "__main__":

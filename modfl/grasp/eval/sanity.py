@@ -4,7 +4,7 @@ Ground truth follows graspnetAPI's ``loadGrasp``: for every label point p, view 
 an object with 0 < μ ≤ max_mu and no scene collision, a grasp at p with rotation
 pose_R · R(−view_v, angle), score 1.1 − μ, moved into the frame's camera by the object's pose.
 
-``python -m modfl.grasp.eval.sanity ROOT [--camera kinect] [--n 200]`` prints AP for the three sets.
+``python -m modfl.grasp.eval.sanity ROOT [--camera kinect] [--n 200] [--contacts sdf|mesh]`` prints AP for the three sets.
 """
 
 from __future__ import annotations
@@ -90,7 +90,8 @@ def random_grasps(scene, n: int, rng: np.random.Generator) -> np.ndarray:
     return make_grasp_array(rng.random(n), rng.uniform(0.01, 0.1, n), rng.choice([0.01, 0.02, 0.03, 0.04], n), rot, trans)
 
 
-def run(root: Path, camera: str = "kinect", n: int = 200, split: str = "all", seed: int = 0, top_k: int = 50) -> dict:
+def run(root: Path, camera: str = "kinect", n: int = 200, split: str = "all", seed: int = 0, top_k: int = 50,
+        contacts: str = "sdf") -> dict:
     loader = SceneLoader(root, camera)
     rng = np.random.default_rng(seed)
     aps: dict[str, list[float]] = {"gt": [], "perturbed": [], "random": []}
@@ -99,9 +100,9 @@ def run(root: Path, camera: str = "kinect", n: int = 200, split: str = "all", se
             frame = loader.frame(scene_id, ann)
             gt = ground_truth_grasps(root, scene_id, ann, loader)
             gt = gt[rng.permutation(len(gt))[:n]]
-            aps["gt"].append(evaluate_frame(gt, frame, top_k).ap)
-            aps["perturbed"].append(evaluate_frame(perturb_grasps(gt, rng), frame, top_k).ap)
-            aps["random"].append(evaluate_frame(random_grasps(frame, n, rng), frame, top_k).ap)
+            aps["gt"].append(evaluate_frame(gt, frame, top_k, contacts=contacts).ap)
+            aps["perturbed"].append(evaluate_frame(perturb_grasps(gt, rng), frame, top_k, contacts=contacts).ap)
+            aps["random"].append(evaluate_frame(random_grasps(frame, n, rng), frame, top_k, contacts=contacts).ap)
     return {k: float(np.mean(v)) if v else None for k, v in aps.items()} | {"frames": len(aps["gt"])}
 
 
@@ -112,8 +113,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--split", default="all")
     ap.add_argument("--top-k", type=int, default=50)
+    ap.add_argument("--contacts", default="sdf", choices=("sdf", "mesh"))
     args = ap.parse_args()
-    print(run(args.root, args.camera, args.n, args.split, top_k=args.top_k))
+    print(run(args.root, args.camera, args.n, args.split, top_k=args.top_k, contacts=args.contacts))
 
 
 if __name__ == "__main__":
