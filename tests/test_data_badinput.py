@@ -130,3 +130,13 @@ def test_unknown_split_and_bad_object_list(root):
     assert "val" in _one_line(e)
     (layout.scene_dir(root, 1) / "object_id_list.txt").write_text("a b\n")
     assert any("object_id_list.txt" in p for p in check_root(root).problems)
+
+
+def test_missing_training_labels_point_to_the_labels_command(root):
+    import shutil as sh
+
+    sh.rmtree(root / layout.ECONOMIC_DIR)
+    with pytest.raises(DataError) as e:
+        GraspNetFrames(root, scene_ids=[0], num_points=256)[0]
+    assert "modfl data labels" in _one_line(e)
+    assert len(GraspNetFrames(root, scene_ids=[0], num_points=256, labels=False)[0]["point_clouds"]) == 256

@@ -202,6 +202,9 @@ class GraspNetFrames:
             info["cam0_wrt_table"] = load_npy(cam / "cam0_wrt_table.npy", shape=(4, 4))
         if self.labels:
             path = layout.economic_label_path(self.root, scene_id)
+            if not path.is_file():
+                raise DataError(f"{path}: missing; build the training labels with `modfl data labels {self.root}` "
+                                f"or read without labels (labels=False)")
             eco = load_npz(path, ECONOMIC_FIELDS)
             n = eco["points"].shape[0]
             for k, v in eco.items():
@@ -261,6 +264,9 @@ class GraspNetFrames:
         }
         poses_list = [meta["poses"][:, :, i].copy() for i in range(meta["cls_indexes"].size)]
         if self.labels:
+            if not paths["graspness"].is_file():
+                raise DataError(f"{paths['graspness']}: missing; build the training labels with "
+                                f"`modfl data labels {self.root}` or read without labels (labels=False)")
             graspness = load_npy(paths["graspness"])
             if graspness.ndim == 1:
                 graspness = graspness[:, None]
