@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from modfl.errors import DataError, UserError
+from modfl.errors import UserError
 from modfl.grasp.eval.dump import EvalReport, SceneResult
 from modfl.grasp.eval.frame import FrameResult, evaluate_frame
 from modfl.grasp.eval.predict import iter_predictions, save_dump_frame
@@ -156,11 +156,8 @@ def evaluate_checkpoint(
     scene_ids = scenes_in_root(data_root, split)
     if not scene_ids:
         raise UserError(f"{data_root}: holds no test scene of split {split!r} (seen 100-129, similar 130-159, novel 160-189)")
-    try:
-        frames = GraspNetFrames(data_root, scene_ids=scene_ids, camera=camera, num_points=num_points,
-                                augment=False, labels=False, seed=0)
-    except DataError:
-        raise
+    frames = GraspNetFrames(data_root, scene_ids=scene_ids, camera=camera, num_points=num_points,
+                            augment=False, labels=False, seed=0)
     loader = SceneLoader(data_root, camera)
     n = len(frames)
     indices = range(min(n, max_frames) if max_frames else n)
