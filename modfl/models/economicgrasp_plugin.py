@@ -25,6 +25,12 @@ PLUGIN = ModelSpec(
     params=(
         Param("num_points", int, None, "points per cloud (default from the preset)", min=1, nullable=True),
         Param("num_seeds", int, None, "FPS seeds per scene (default from the preset)", min=1, nullable=True),
+        # upstream matches seeds to label points within 5 mm, right for GraspNet-1B's dense labels; the synthetic
+        # benchmark's label points are 1-1.4 cm apart, where 5 mm leaves ~1% of seeds supervised
+        Param("label_distance", float, 0.01, "seed-to-label-point matching radius in m (upstream 0.005 for the real "
+              "GraspNet-1B labels; 0.01 for the synthetic benchmark)", min=0.0),
+        Param("score_decode", str, None, "grasp score decode: softmax (paper) or raw (official code)",
+              choices=("softmax", "raw"), nullable=True),
     ),
     task_hints=_hints,
 )
