@@ -63,10 +63,11 @@ class GPDTask(Task):
     def __init__(self, num_clients: int, seed: int, data_root: str = "", synth_preset: str = "default",
                  scenes_per_client: int = 0, partition: str = "iid", camera: str = "kinect", num_points: int = 0,
                  top_k: int = 50, batch_size: int = 2, augment: bool = True, eval_frames: int = 0,
-                 hints: dict | None = None):
+                 contacts: str = "sdf", hints: dict | None = None):
         hints = hints or {}
         self.batch_size = batch_size
         self.top_k = top_k
+        self.contacts = contacts
         self.camera = camera
         self.num_points = num_points or int(hints.get("num_points", 20000))
         self.eval_frames = eval_frames
@@ -102,7 +103,7 @@ class GPDTask(Task):
         return collate(samples)
 
     def describe(self) -> dict[str, Any]:
-        return {**self.source, "camera": self.camera, "partition": self.partition_mode,
+        return {**self.source, "camera": self.camera, "partition": self.partition_mode, "contacts": self.contacts,
                 "client_scenes": {str(c): sc for c, sc in enumerate(self.client_scenes)}}
 
     def _eval_set(self, split: str) -> GraspNetFrames | None:
@@ -123,7 +124,8 @@ class GPDTask(Task):
             idx = idx[: self.eval_frames]
         precisions = []
         for scene_id, ann_id, grasps in iter_predictions(model, ds, idx, self.batch_size):
-            res = evaluate_frame(grasps, self._loader.frame(scene_id, ann_id), top_k=self.top_k)
+            res = evaluate_frame(grasps, self._loader.frame(scene_id, ann_id), top_k=self.top_k,
+                                 contacts=self.contacts)
             precisions.append(res.precision)
         p = np.stack(precisions)                        # (frames, top_k, 6 friction coefficients)
         ap_mu = p.mean(axis=(0, 1))                      # per mu in (0.2, 0.4, ..., 1.2)
@@ -160,6 +162,8 @@ PLUGIN = TaskSpec(
         Param("top_k", int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1),
         Param("batch_size", int, 2, "local batch size (scenes)", min=1),
         Param("augment", bool, True, "x-flip and rotation augmentation of training frames"),
+        Param("contacts", str, "sdf", "force-closure contacts: sdf (graspnetAPI's, comparable to published AP) or "
+              "mesh (exact raycast)", choices=("sdf", "mesh")),
         Param("eval_frames", int, 0, "evaluate only the first N frames of each split (0: all)", min=0),
     ),
 )

@@ -1,6 +1,6 @@
 """Score a trained model from its run directory: ``modfl eval CHECKPOINT --split ...``.
 
-CHECKPOINT is a run directory (its ``final.safetensors``, else its newest ``checkpoints/round_XXXX``) or
+CHECKPOINT is a run directory (its ``final.safetensors``, else its newest ``checkpoints/round_NNNN``) or
 a ``.safetensors`` file inside one. The model, preset and knobs come from the run's ``config.toml``; the
 data root from ``--root``, else the run's task config (``data_root``), else its ``data.json`` ("root"
 or "data_root": the synthetic benchmark the run trained on). Frames are read without augmentation or
@@ -36,14 +36,14 @@ def resolve_checkpoint(path: Path) -> tuple[Path, Path]:
         rounds = sorted((p for p in (run_dir / "checkpoints").glob("round_*.safetensors") if _ROUND_FILE.match(p.name)),
                         key=lambda p: int(_ROUND_FILE.match(p.name).group(1)))
         if not rounds:
-            raise UserError(f"{run_dir}: no final.safetensors and no checkpoints/round_XXXX.safetensors; "
+            raise UserError(f"{run_dir}: no final.safetensors and no checkpoints/round_NNNN.safetensors; "
                             "pass a modfl run directory whose training finished at least one round")
         return run_dir, rounds[-1]
     if not path.is_file():
         raise UserError(f"{path}: no such run directory or checkpoint file")
     if path.suffix != ".safetensors" or path.name.endswith(".clients.safetensors"):
         raise UserError(f"{path}: not a model checkpoint; pass a run directory, its final.safetensors or "
-                        "checkpoints/round_XXXX.safetensors")
+                        "checkpoints/round_NNNN.safetensors")
     run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
     return run_dir, path
 

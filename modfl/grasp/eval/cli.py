@@ -119,7 +119,7 @@ def run_checkpoint_eval(checkpoint: Path, split: str, root: Optional[Path], top_
 
 def command(
     checkpoint: Optional[Path] = typer.Argument(
-        None, help="run directory, or final.safetensors / checkpoints/round_XXXX.safetensors inside one"),
+        None, help="run directory, or final.safetensors / checkpoints/round_NNNN.safetensors inside one"),
     dump: Optional[Path] = typer.Option(None, "--dump", help="score this dump folder instead: scene_%04d/<camera>/%04d.npy, (N,17) grasps"),
     root: Optional[Path] = typer.Option(None, "--root", help="GraspNet-format root (models/, scenes/); with CHECKPOINT default: the run's data root"),
     split: Split = typer.Option(Split.all, "--split", help="test split to score"),
