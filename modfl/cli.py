@@ -144,15 +144,25 @@ def cost(
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
-    t = Table(title=f"communication cost, n={clients}, R={rounds}")
-    for c in ("method", "strategy", "bytes", "GB", "exact", "formula", "note"):
-        t.add_column(c)
+    t = Table(title=f"communication cost, n={clients}, R={rounds} (GB = 1e9 bytes)")
+    for c in ("method", "strategy", "GB", "bytes", "", "formula"):
+        t.add_column(c, justify="right" if c in ("GB", "bytes") else "left")
+    notes = []
     for r in rows:
-        b = str(r["bytes_low"]) if r["exact"] else f"{r['bytes_low']} .. {r['bytes_high']}"
+        if r["bytes_low"] is None:
+            t.add_row(escape(r["method"]), escape(r["strategy"]), "-", "-", "", escape(r["note"]))
+            continue
+        b = f"{r['bytes_low']:,}" if r["exact"] else f"{r['bytes_low']:,} .. {r['bytes_high']:,}"
         g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
-        t.add_row(escape(r["method"]), escape(r["strategy"]), b, g, "yes" if r["exact"] else "bound",
-                  escape(r["formula"]), escape(r["note"]))
+        mark = ""
+        if r["note"]:
+            notes.append(f"[{len(notes) + 1}] {r['method']}: {r['note']}")
+            mark = f"[{len(notes)}]"
+        t.add_row(escape(r["method"]), escape(r["strategy"]), g, b, "exact" if r["exact"] else f"bound {mark}",
+                  escape(r["formula"]))
     out.print(t)
+    for n in notes:
+        out.print(escape(n), highlight=False)
 
 
 @app.command()

@@ -28,7 +28,7 @@ from modfl.core.rundir import config_hash, dump_toml, load_toml, new_run_dir, at
 from modfl.core.transport import ClientRunner
 from modfl.errors import ConfigError, UserError
 
-DEFAULT_MODEL = "toy"
+DEFAULT_MODEL = "economicgrasp"
 DEFAULT_STRATEGY = "adaptive"
 
 RUN_PARAMS: tuple[Param, ...] = (
@@ -81,7 +81,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     if preset not in mspec.presets:
         raise ConfigError(f"unknown preset {preset!r} for model {model_name}; known presets: {', '.join(mspec.presets)}")
 
-    run_given = {k: v for k, v in base["run"].items()}
+    run_given = {**tspec.run_defaults, **base["run"]}
     for k in [p.name for p in RUN_PARAMS]:
         if flags.get(k) is not None:
             run_given[k] = flags[k]

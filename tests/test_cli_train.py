@@ -129,9 +129,13 @@ def test_resume_refuses_other_model_or_strategy(modfl_bin, tmp_path):
 
 
 def test_help_lists_plugin_options(modfl_bin):
-    r = run(modfl_bin, "train", "--strategy", "adaptive", "--help")
+    r = run(modfl_bin, "train", "--strategy", "adaptive", "--model", "toy", "--help")
     assert r.returncode == 0
     assert "--zeta" in r.stdout and "--tau1" in r.stdout and "--samples-per-client" in r.stdout
+    # the default model is EconomicGrasp on the GPD task
+    r = run(modfl_bin, "train", "--strategy", "fedlama", "--help")
+    assert r.returncode == 0
+    assert "--phi" in r.stdout and "--synth-preset" in r.stdout and "--label-distance" in r.stdout
 
 
 def test_models_cost_plugins_commands(modfl_bin):

@@ -51,8 +51,11 @@ class ModelSpec:
 class TaskSpec:
     name: str
     description: str
-    factory: Callable[..., Any]                 # factory(preset, num_clients, seed, **knobs) -> Task
+    factory: Callable[..., Any]                 # factory(num_clients, seed, **knobs) -> Task
     params: tuple[Param, ...] = ()
+    #: run options this task's data suggests (e.g. how many clients its default data supports); the user's flags and
+    #: config file still win
+    run_defaults: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -166,4 +166,6 @@ PLUGIN = TaskSpec(
               "mesh (exact raycast)", choices=("sdf", "mesh")),
         Param("eval_frames", int, 0, "evaluate only the first N frames of each split (0: all)", min=0),
     ),
+    # the default synthetic benchmark has 20 train scenes: 4 clients x 5 scenes, the paper's scenes per client
+    run_defaults={"clients": 4, "rounds": 12},
 )
