@@ -2,7 +2,7 @@
 module-wise similarity S_m, against a plain numpy sum of the same bytes (the memory-bandwidth proxy) and, when flwr is
 installed, Flower's `aggregate_arrayrecords` (weighted mean only, no similarity).
 
-    .venv/bin/python bench/bench_aggregation.py [--clients 20] [--repeats 5]
+    .venv/bin/python bench/bench_aggregation.py [--clients 20] [--repeats 9] [--threads 1 2]
 
 Prints seconds per aggregation (best of repeats) and the ratios; higher ratio = faster than the baseline.
 """
@@ -37,7 +37,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--threads", type=int, nargs="*", default=None,
+                    help="torch thread counts to time (default: 1 and the machine's default)")
     a = ap.parse_args()
+    default_threads = torch.get_num_threads()
+    thread_counts = a.threads or sorted({1, default_threads})
     g = torch.Generator().manual_seed(0)
     updates = [{m: torch.randn(n, generator=g) for m, n in SIZES.items()} for _ in range(a.clients)]
     total = sum(SIZES.values())
@@ -66,18 +70,22 @@ def main():
             np.add(acc, x, out=acc)
         return acc
 
-    fns = [numpy_sum, modfl_agg, modfl_mean_only]
     flower = _flower(updates, samples)
-    if flower is not None:
-        fns.append(flower)
-    times = interleaved_best(fns, a.repeats)
+    for threads in thread_counts:
+        # numpy's sum is single-threaded whatever torch does, so it is the same baseline at every thread count
+        torch.set_num_threads(threads)
+        fns = [numpy_sum, modfl_agg, modfl_mean_only] + ([flower] if flower is not None else [])
+        _report(a.clients, total, interleaved_best(fns, a.repeats), flower is not None)
+
+
+def _report(clients, total, times, have_flower):
     t_np, t_sim, t_mean = times[:3]
-    gb = a.clients * total * 4 / 1e9
-    print(f"clients={a.clients} params={total:,} bytes/agg={gb:.3f} GB  torch threads={torch.get_num_threads()}")
+    gb = clients * total * 4 / 1e9
+    print(f"clients={clients} params={total:,} bytes/agg={gb:.3f} GB  torch threads={torch.get_num_threads()}")
     print(f"numpy sum (baseline)          {t_np * 1e3:8.1f} ms  {gb / t_np:6.2f} GB/s")
     print(f"modfl mean + S_m              {t_sim * 1e3:8.1f} ms  {gb / t_sim:6.2f} GB/s  ratio vs numpy {t_np / t_sim:.2f}x")
     print(f"modfl mean only               {t_mean * 1e3:8.1f} ms  {gb / t_mean:6.2f} GB/s  ratio vs numpy {t_np / t_mean:.2f}x")
-    if flower is None:
+    if not have_flower:
         print("flwr not available; skipping the Flower comparison (pip install 'modfl[flower]')")
         return
     t_fl = times[3]

@@ -157,3 +157,41 @@ def test_budget_stops_before_exceeding():
     s = asm.federation.run()
     assert s["rounds_completed"] == 2 and s["bytes_total"] == 10 * w <= 12 * w
     assert "budget" in s["stopped"]
+
+
+def test_federation_aggregates_in_client_order_whatever_order_replies_arrive():
+    """A transport that answers in a shuffled order (network, file drop) gives the bitwise-same run."""
+    import random
+
+    def shuffled(transport, seed):
+        inner = transport.run_phase
+
+        def run_phase(work):
+            replies = list(inner(work))
+            random.Random(seed + work.round * 10 + work.phase_index).shuffle(replies)
+            assert [r.client_id for r in replies] != sorted(r.client_id for r in replies) or len(replies) < 3
+            yield from replies
+        transport.run_phase = run_phase
+
+    ref = toy_federation("adaptive", clients=5, rounds=2, extra={"zeta": 2})
+    ref.federation.run()
+    other = toy_federation("adaptive", clients=5, rounds=2, extra={"zeta": 2})
+    shuffled(other.transport, 7)
+    other.federation.run()
+    assert states_equal(ref.federation.global_state, other.federation.global_state)
+    sims = [ln["similarity"] for ln in ref.federation.metrics_lines if ln.get("type") == "phase"]
+    assert sims == [ln["similarity"] for ln in other.federation.metrics_lines if ln.get("type") == "phase"]
+
+
+def test_federation_refuses_duplicate_or_foreign_replies():
+    from modfl.core.transport import Reply
+
+    fed = toy_federation("fedavg", clients=3, rounds=1)
+    inner = fed.transport.run_phase
+
+    def dup(work):
+        replies = list(inner(work))
+        yield from replies + [Reply(replies[0].client_id, 1, replies[0].update, 0.0, {})]
+    fed.transport.run_phase = dup
+    with pytest.raises(RuntimeError, match="unexpected reply from client 0"):
+        fed.federation.run()

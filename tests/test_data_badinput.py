@@ -140,3 +140,11 @@ def test_missing_training_labels_point_to_the_labels_command(root):
         GraspNetFrames(root, scene_ids=[0], num_points=256)[0]
     assert "modfl data labels" in _one_line(e)
     assert len(GraspNetFrames(root, scene_ids=[0], num_points=256, labels=False)[0]["point_clouds"]) == 256
+
+
+def test_check_reports_graspness_rows_that_do_not_match_the_mask(root):
+    path = layout.frame_paths(root, 0, "kinect", 0)["graspness"]
+    assert not any("graspness" in p for p in check_root(root, deep=True).problems)
+    np.save(path, np.zeros((7, 1), np.float32))
+    problems = [p for p in check_root(root, deep=True).problems if str(path) in p]
+    assert problems and "7 rows" in problems[0]

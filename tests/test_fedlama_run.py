@@ -212,3 +212,35 @@ def test_cli_cost_explains_it_can_only_bound_fedlama(modfl_bin):
     lama, fedavg = rows["fedlama"], rows["t1"]
     assert lama["exact"] is False and "only be bounded" in lama["note"]
     assert 0 < lama["bytes_low"] < lama["bytes_high"] <= fedavg["bytes_low"]
+
+
+def test_buffers_local_never_moves_norm_statistics_and_follow_moves_them():
+    from modfl.strategies.fedlama import is_norm_statistic
+
+    for mode in ("follow", "local"):
+        asm = _fedlama(rounds=3, buffers=mode)
+        asm.federation.run()
+        strat = asm.strategy
+        stats = [k for k in asm.federation.ctx.key_bytes if is_norm_statistic(k)]
+        assert stats                                      # the toy model's BatchNorm running_mean / running_var
+        every_layer = strat.sync_keys(range(len(strat.layers)))
+        states = asm.transport.client_states()
+        if mode == "local":
+            # never averaged: each client keeps the statistics of its own data
+            assert not set(stats) & set(every_layer)
+            assert all(not torch.equal(states[0][k], states[1][k]) for k in stats)
+        else:
+            # they travel with their layer; round 0 syncs every layer, so right after it clients agree
+            assert set(stats) <= set(every_layer)
+
+
+def test_relax_bias_norm_makes_biases_eligible_for_longer_intervals():
+    off = _fedlama(rounds=3).strategy
+    on = _fedlama(rounds=3, relax_bias_norm=True)
+    on.federation.run()
+    strat = on.strategy
+    biases = [i for i, lay in enumerate(strat.layers) if lay.keys[0].endswith(".bias")]
+    assert biases and not any(off.eligible()[i] for i in biases)       # official: never relaxed
+    assert all(strat.eligible())
+    # with every layer eligible, the cut-off relaxes some bias to phi in this run
+    assert any(strat.intervals[i] == strat.phi for i in biases)

@@ -99,6 +99,10 @@ class Federation:
     # -- the loop -----------------------------------------------------------------------------------------------------------
     def run(self) -> dict:
         t_start = time.perf_counter() - self.state.wall_s
+        if self.state.next_round == 0 and self.eval_every > 0 and not any(
+                ln.get("type") == "eval" and ln["round"] == -1 for ln in self.metrics_lines):
+            # the untrained model's score, so every run shows what training gained (logged as round -1, 0 bytes)
+            self._evaluate(-1, initial=True)
         for r in range(self.state.next_round, self.rounds):
             if not self._run_round(r):
                 break
@@ -151,6 +155,28 @@ class Federation:
             pi += 1
         return True
 
+    @staticmethod
+    def _in_order(replies, clients):
+        """Yield replies in client-id order, whatever order the transport delivers them in.
+
+        An in-order transport (the memory one) streams straight through; a reply that arrives early waits until every
+        lower id has been yielded, so the sums are the same float additions in the same order (bitwise) either way.
+        """
+        expected = list(clients)
+        held: dict[int, Any] = {}
+        i = 0
+        for reply in replies:
+            cid = reply.client_id
+            if cid not in clients or cid in held or cid in expected[:i]:
+                raise RuntimeError(f"transport returned an unexpected reply from client {cid}")
+            held[cid] = reply
+            while i < len(expected) and expected[i] in held:
+                yield held.pop(expected[i])
+                i += 1
+        # clients that never answered are reported by the caller; yield what arrived after a gap, still in order
+        for cid in sorted(held):
+            yield held[cid]
+
     def _run_phase(self, r, pi, phase, clients, down_keys, up_keys, bc_keys) -> PhaseResult:
         down = {k: self.global_state[k] for k in down_keys}
         bytes_down = 0
@@ -168,9 +194,7 @@ class Federation:
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []
-        for reply in self.transport.run_phase(work):
-            if reply.client_id not in clients or reply.client_id in seen:
-                raise RuntimeError(f"transport returned an unexpected reply from client {reply.client_id}")
+        for reply in self._in_order(self.transport.run_phase(work), clients):
             seen.append(reply.client_id)
             if acc is not None:
                 upd = reply.update
@@ -207,10 +231,11 @@ class Federation:
                            bytes_down=bytes_down, client_metrics=client_metrics)
 
     # -- evaluation ---------------------------------------------------------------------------------------------------------
-    def _evaluate(self, r: int) -> dict:
+    def _evaluate(self, r: int, initial: bool = False) -> dict:
         seed_everything(derive_seed(self.seed, "eval", r))
         line: dict[str, Any] = {"type": "eval", "round": r, "bytes_cum": self.ledger.total()}
-        if self.strategy.evaluates_clients:
+        # before round 0 every client holds the initial global model, so clients' models need no separate evaluation
+        if self.strategy.evaluates_clients and not initial:
             states = self.transport.client_states()
             if states is None:
                 raise RuntimeError("this strategy evaluates clients' models, but the transport cannot provide them")
@@ -275,6 +300,12 @@ class Federation:
         assert self.run_dir is not None
         ck = self.run_dir / "checkpoints" / "latest.json"
         if not ck.exists():
+            # killed during round 0: start over, keeping only the (deterministic) evaluation of the untrained model
+            mpath = self.run_dir / "metrics.jsonl"
+            if mpath.exists():
+                kept = [ln for ln in mpath.read_text().splitlines() if ln.strip() and json.loads(ln)["round"] < 0]
+                atomic_write_text(mpath, "".join(ln + "\n" for ln in kept))
+                self.metrics_lines = [json.loads(ln) for ln in kept]
             return 0
         info = json.loads(ck.read_text())
         if info.get("config_hash") != self.config_hash:
@@ -330,6 +361,8 @@ class Federation:
             "wall_s": self.state.wall_s,
             "stopped": self.state.stopped,
             "final_eval": self.state.last_eval,
+            "initial_eval": next((ln for ln in self.metrics_lines if ln.get("type") == "eval" and ln["round"] == -1),
+                                 None),
         }
 
     def save_final(self) -> None:

@@ -24,6 +24,7 @@ def check(
 ) -> None:
     """Validate ROOT and list exactly what is missing or malformed."""
     from rich.console import Console
+    from rich.markup import escape
 
     from modfl.grasp import layout
     from modfl.grasp.rootcheck import check_root
@@ -33,9 +34,10 @@ def check(
     con = Console()
     con.print(rep.summary())
     for w in rep.warnings:
-        con.print(f"[yellow]warning[/]: {w}", highlight=False)
+        con.print(f"[yellow]warning[/]: {escape(w)}", highlight=False, soft_wrap=True)
     for p in rep.problems:
-        con.print(f"[red]problem[/]: {p}", highlight=False)
+        # one line per problem, never wrapped inside a path; file text escaped so "[...]" is not read as markup
+        con.print(f"[red]problem[/]: {escape(p)}", highlight=False, soft_wrap=True)
     if not rep.ok:
         raise DataError(f"{root}: {len(rep.problems)} problem(s) found; first: {rep.problems[0]}")
     con.print("[green]ok[/]")

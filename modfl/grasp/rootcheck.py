@@ -171,10 +171,36 @@ def _check_frame(root: Path, s: int, cam: str, ann: int, ids: list[int], rep: Ro
             g = np.load(paths["graspness"], allow_pickle=False, mmap_mode="r")
             if g.ndim not in (1, 2) or (g.ndim == 2 and g.shape[1] != 1):
                 P(f"{paths['graspness']}: shape {g.shape}, expected (N_masked,1)")
+            elif paths["label"].is_file() and paths["meta"].is_file():
+                counts = _masked_counts(root, s, cam, ann, depth, paths)
+                if counts and g.shape[0] not in counts:
+                    P(f"{paths['graspness']}: {g.shape[0]} rows, but the frame's masked cloud has "
+                      f"{' or '.join(str(c) for c in sorted(set(counts)))} points (workspace mask / depth > 0); "
+                      "regenerate it with `modfl data labels`")
     except DataError as exc:
         P(str(exc))
     except (ValueError, OSError) as exc:
         P(f"{paths['graspness']}: unreadable ({exc})")
+
+
+def _masked_counts(root: Path, s: int, cam: str, ann: int, depth: np.ndarray, paths: dict) -> list[int]:
+    """Point counts a graspness file may have: the reader's workspace-masked cloud, or all valid depth (no outlier
+    removal); empty when the camera poses needed for the workspace mask are unreadable (reported elsewhere)."""
+    from modfl.grasp.fileio import load_png
+    from modfl.grasp.pointcloud import backproject, workspace_mask
+
+    meta = read_meta(paths["meta"])
+    seg = load_png(paths["label"], np.uint8, shape=depth.shape)
+    valid = depth > 0
+    cdir = layout.camera_dir(root, s, cam)
+    try:
+        poses = np.load(cdir / "camera_poses.npy", allow_pickle=False)
+        table = np.load(cdir / "cam0_wrt_table.npy", allow_pickle=False)
+        cam_to_table = table @ poses[ann]
+    except (OSError, ValueError, IndexError):
+        return []
+    cloud = backproject(depth, meta["K"], meta["factor_depth"])
+    return [int((valid & workspace_mask(cloud, seg, cam_to_table)).sum()), int(valid.sum())]
 
 
 def _check_object(root: Path, oid: int, rep: RootReport) -> int:
@@ -227,7 +253,7 @@ def _check_collision(root: Path, s: int, ids: list[int], label_np: dict[int, int
 def _check_economic(root: Path, s: int, n_obj: int, rep: RootReport) -> None:
     path = layout.economic_label_path(root, s)
     if not path.is_file():
-        rep.warnings.append(f"{path}: missing; EconomicGrasp training labels (dataset/generate_economic.py) are needed to train")
+        rep.warnings.append(f"{path}: missing; EconomicGrasp training labels are needed to train; build them with `modfl data labels ROOT`")
         return
     try:
         h = npz_headers(path)

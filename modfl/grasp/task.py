@@ -115,29 +115,38 @@ class GPDTask(Task):
                                                     num_points=self.num_points, augment=False, labels=False, seed=0)
         return self._eval_sets[split]
 
-    def evaluate(self, model: nn.Module, split: str) -> dict[str, float]:
+    def _precisions(self, model: nn.Module, split: str) -> np.ndarray | None:
+        """The (frames, top_k, 6) precision stack of one test split, or None when the root has none of its scenes."""
         ds = self._eval_set(split)
         if ds is None:
-            return {}
+            return None
         idx = list(range(len(ds)))
         if self.eval_frames:
             idx = idx[: self.eval_frames]
-        precisions = []
-        for scene_id, ann_id, grasps in iter_predictions(model, ds, idx, self.batch_size):
-            res = evaluate_frame(grasps, self._loader.frame(scene_id, ann_id), top_k=self.top_k,
-                                 contacts=self.contacts)
-            precisions.append(res.precision)
-        p = np.stack(precisions)                        # (frames, top_k, 6 friction coefficients)
+        precisions = [evaluate_frame(grasps, self._loader.frame(scene_id, ann_id), top_k=self.top_k,
+                                     contacts=self.contacts).precision
+                      for scene_id, ann_id, grasps in iter_predictions(model, ds, idx, self.batch_size)]
+        return np.stack(precisions)
+
+    @staticmethod
+    def _metrics(p: np.ndarray) -> dict[str, float]:
         ap_mu = p.mean(axis=(0, 1))                      # per mu in (0.2, 0.4, ..., 1.2)
         return {"AP": float(100 * p.mean()), "AP_0.8": float(100 * ap_mu[3]), "AP_0.4": float(100 * ap_mu[1]),
-                "frames": float(len(precisions))}
+                "frames": float(p.shape[0])}
+
+    def evaluate(self, model: nn.Module, split: str) -> dict[str, float]:
+        p = self._precisions(model, split)
+        return {} if p is None else self._metrics(p)
 
     def evaluate_splits(self, model: nn.Module, splits: Sequence[str]) -> dict[str, dict[str, float]]:
-        out = {s: self.evaluate(model, s) for s in splits}
-        present = [s for s in EVAL_SPLITS if out.get(s)]
+        stacks = {s: self._precisions(model, s) for s in splits}
+        out = {s: self._metrics(p) for s, p in stacks.items() if p is not None}
+        present = [stacks[s] for s in EVAL_SPLITS if stacks.get(s) is not None]
         if present:
-            out["overall"] = {k: float(np.mean([out[s][k] for s in present])) for k in ("AP", "AP_0.8", "AP_0.4")}
-        return {k: v for k, v in out.items() if v}
+            # pooled over every frame scored, as graspnetAPI's eval_all and `modfl eval` do (with equal frame counts
+            # per split this is the mean of the split APs)
+            out["overall"] = self._metrics(np.concatenate(present))
+        return out
 
 
 def build(num_clients: int, seed: int, **knobs) -> GPDTask:

@@ -60,23 +60,29 @@ class RunDisplay:
         if self.progress:
             vals = " ".join(f"{k}={v:.4f}" for k, v in line.items() if k not in ("type", "round", "bytes_cum")
                             and isinstance(v, float))
-            self.progress.console.print(f"round {line['round']} eval   {vals}", highlight=False)
+            when = "before training" if line["round"] < 0 else f"round {line['round']}"
+            self.progress.console.print(f"{when} eval   {vals}", highlight=False)
             self.progress.update(self._rounds, completed=line["round"] + 1)
 
     def summary(self, s: dict) -> None:
         t = Table(title=f"run summary: {s['strategy']} on {s['model']} ({s['preset']})")
+        init = s.get("initial_eval") or {}
         t.add_column("quantity")
         t.add_column("value", justify="right")
-        t.add_row("rounds", f"{s['rounds_completed']} / {s['rounds_planned']}")
-        t.add_row("clients", str(s["clients"]))
-        t.add_row("communication (GB)", f"{s['gb_total']:.6f}")
-        t.add_row("bytes up / down", f"{s['bytes_up']:,} / {s['bytes_down']:,}")
-        t.add_row("compute per client, mean / max (s)", f"{s['compute_s_mean']:.2f} / {s['compute_s_max']:.2f}")
-        t.add_row("wall time (s)", f"{s['wall_s']:.1f}")
+        if init:
+            t.add_column("before training", justify="right")
+        pad = [""] if init else []
+        t.add_row("rounds", f"{s['rounds_completed']} / {s['rounds_planned']}", *pad)
+        t.add_row("clients", str(s["clients"]), *pad)
+        t.add_row("communication (GB)", f"{s['gb_total']:.6f}", *pad)
+        t.add_row("bytes up / down", f"{s['bytes_up']:,} / {s['bytes_down']:,}", *pad)
+        t.add_row("compute per client, mean / max (s)", f"{s['compute_s_mean']:.2f} / {s['compute_s_max']:.2f}", *pad)
+        t.add_row("wall time (s)", f"{s['wall_s']:.1f}", *pad)
         for k, v in (s.get("final_eval") or {}).items():
             if k not in ("type", "round", "bytes_cum") and isinstance(v, float):
-                t.add_row(k, f"{v:.4f}")
+                before = init.get(k)
+                t.add_row(k, f"{v:.4f}", *([f"{before:.4f}"] if isinstance(before, float) else pad))
         if s.get("stopped"):
-            t.add_row("stopped", s["stopped"])
-        t.add_row("run directory", s["run_dir"])
+            t.add_row("stopped", s["stopped"], *pad)
+        t.add_row("run directory", s["run_dir"], *pad)
         self.console.print(t)

@@ -18,7 +18,7 @@ class StaticModules(TwoPhase):
     def __init__(self, modules: str | None = None, tau1: int | None = None, tau2: int | None = None):
         super().__init__(tau1=tau1, tau2=tau2, modules=modules)
         if modules is None:
-            raise ConfigError("strategy static needs --modules (e.g. --modules 35 or --modules view,grasp_head)")
+            raise ConfigError("strategy static needs --modules: 1-based indices or names from `modfl models MODEL` (e.g. --modules 35)")
         self.modules_spec = modules
         self.chosen: tuple[str, ...] = ()
 
