@@ -5,7 +5,7 @@ graspnetAPI does not install on Python 3.11 as published; put it in its own virt
     python3 -m venv /work/gapi-venv
     /work/gapi-venv/bin/pip install --no-deps graspnetapi==1.2.11
     /work/gapi-venv/bin/pip install numpy scipy transforms3d trimesh tqdm Pillow opencv-python-headless \
-        matplotlib scikit-image autolab_core cvxopt scikit-learn grasp_nms open3d-cpu==0.20.0
+        matplotlib scikit-image autolab_core cvxopt scikit-learn ipython grasp_nms open3d-cpu==0.20.0
 
 Then, with the project's venv (the root needs textured.obj + textured.sdf per object, as the synthetic
 generator writes):
