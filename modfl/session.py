@@ -134,7 +134,7 @@ class Assembled:
         torch.manual_seed(seed)
         self.model = mspec.factory(config["model"]["preset"], **_knobs(config["model"])).to(device)
         task_kwargs = _knobs(config["task"])
-        if mspec.task_hints is not None and "hints" in inspect.signature(tspec.factory).parameters:
+        if mspec.task_hints is not None and _accepts(tspec.factory, "hints"):
             task_kwargs["hints"] = mspec.task_hints(self.model)
         self.task = tspec.factory(num_clients=run["clients"], seed=seed, **task_kwargs)
         self.partition = self.model.partition()
@@ -151,6 +151,12 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             hooks=hooks, config_hash=config_hash(_identity(config)))
+
+
+def _accepts(fn, name: str) -> bool:
+    """Whether `fn` takes keyword `name` (named, or through **kwargs)."""
+    params = inspect.signature(fn).parameters.values()
+    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
 
 
 def _identity(config: dict) -> dict:

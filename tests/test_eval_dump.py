@@ -164,3 +164,15 @@ def test_dump_errors(root_and_dump, tmp_path):
     np.save(p, np.zeros((2, 9)))
     with pytest.raises(UserError, match=r"0000\.npy.*expected \(N, 17\)"):
         evaluate_dump(bad, root, split="novel")
+
+
+def test_cli_json_dash_prints_only_json_on_stdout(root_and_dump, modfl_bin):
+    import subprocess
+
+    root, dump = root_and_dump
+    r = subprocess.run([modfl_bin, "eval", "--dump", str(dump), "--root", str(root), "--split", "novel",
+                        "--top-k", "10", "--json", "-"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)                       # nothing but the report on stdout
+    assert data["top_k"] == 10 and data["groups"]["novel"]["frames"] == 1
+    assert "novel" in r.stderr                        # the table went to stderr

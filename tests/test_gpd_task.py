@@ -64,7 +64,7 @@ def test_eval_frames_limits_the_frames_scored(root):
 
 def test_train_default_model_writes_ap_metrics_and_client_scenes(root, tmp_path, modfl_bin):
     r = subprocess.run([modfl_bin, "train", "--strategy", "adaptive", "--zeta", "2", "--clients", "2",
-                        "--rounds", "1", "--data-root", str(root), "--eval-frames", "1", "--out", str(tmp_path),
+                        "--rounds", "1", "--data-root", str(root), "--out", str(tmp_path),
                         "--json"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads(r.stdout)
@@ -83,3 +83,29 @@ def test_train_default_model_writes_ap_metrics_and_client_scenes(root, tmp_path,
     # 3 train scenes over 2 clients: floor(3 / 2) = 1 disjoint scene each (the paper's k scenes per client)
     held = [s for v in data["client_scenes"].values() for s in v]
     assert len(held) == len(set(held)) == 2
+    # `modfl eval` of the saved model reproduces the training's final evaluation exactly (same clouds, same points)
+    r = subprocess.run([modfl_bin, "eval", str(run), "--split", "all", "--json", "-"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    groups = json.loads(r.stdout)["groups"]
+    for s in ("seen", "similar", "novel", "overall"):
+        assert groups[s]["ap"] == pytest.approx(evals[1][f"{s}/AP"], abs=1e-9), s
+        assert groups[s]["frames"] == evals[1][f"{s}/frames"]
+
+
+def test_training_task_uses_the_models_point_count(root):
+    from modfl.session import Assembled, resolve_config
+
+    cfg = resolve_config({"strategy": "fedavg", "clients": 2, "rounds": 0}, {"data_root": str(root)}, None)
+    asm = Assembled(cfg, None)
+    assert asm.task.num_points == asm.model.num_points == 4096      # the tiny preset's own count, not 20000
+
+
+def test_a_frames_cloud_does_not_depend_on_which_scenes_the_dataset_holds(root):
+    from modfl.grasp.reader import GraspNetFrames
+
+    one = GraspNetFrames(root, scene_ids=[130], num_points=512, augment=False, labels=False, seed=0)
+    many = GraspNetFrames(root, split="test", num_points=512, augment=False, labels=False, seed=0)
+    j = [i for i, f in enumerate(many.frames) if f[0] == 130][0]
+    assert j > 0                                                      # a different position in the bigger set
+    np.testing.assert_array_equal(one[0]["point_clouds"], many[j]["point_clouds"])

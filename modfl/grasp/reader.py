@@ -179,14 +179,16 @@ class GraspNetFrames:
         return len(self.frames)
 
     def set_epoch(self, epoch: int) -> None:
-        """Augmentation and sampling are seeded by (seed, epoch, index) so runs are reproducible."""
+        """Augmentation and sampling are seeded by (seed, epoch, scene id, frame id) so runs are reproducible."""
         self.epoch = int(epoch)
 
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < len(self.frames):
             raise IndexError(index)
         scene_id, ann_id = self.frames[index]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
+        # seeded by the frame's identity, not its position: the same frame gets the same cloud whichever scenes the
+        # dataset holds (a split's evaluation equals its part of an `all` evaluation)
+        rng = np.random.default_rng([self.seed, self.epoch, scene_id, ann_id])
         return self.load_frame(scene_id, ann_id, rng)
 
     # ------------------------------------------------------------ loading

@@ -149,10 +149,10 @@ class GPDTask(Task):
         return out
 
 
-def build(num_clients: int, seed: int, **knobs) -> GPDTask:
+def build(num_clients: int, seed: int, hints: dict | None = None, **knobs) -> GPDTask:
     if knobs.get("partition", "iid") not in ("iid", "family"):
         raise ConfigError(f"--partition must be iid or family, not {knobs['partition']!r}")
-    return GPDTask(num_clients, seed, **knobs)
+    return GPDTask(num_clients, seed, hints=hints, **knobs)
 
 
 PLUGIN = TaskSpec(

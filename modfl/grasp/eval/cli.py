@@ -69,10 +69,14 @@ def _emit(report: dict, json_out: Optional[Path], quiet: bool) -> dict:
     from rich.console import Console
     from rich.markup import escape
 
-    console = Console(quiet=quiet)
+    to_stdout = json_out is not None and str(json_out) == "-"
+    # with `--json -` stdout carries only the JSON (as `modfl train --json`), so the table goes to stderr
+    console = Console(quiet=quiet, stderr=to_stdout)
     console.print(report_table(report))
     console.print(escape(report_caption(report)), soft_wrap=True, highlight=False)
-    if json_out is not None:
+    if to_stdout:
+        print(json.dumps(report, indent=2))
+    elif json_out is not None:
         from modfl.core.rundir import atomic_write_text
 
         json_out.parent.mkdir(parents=True, exist_ok=True)
@@ -131,7 +135,7 @@ def command(
     batch_size: int = typer.Option(2, "--batch-size", help="with CHECKPOINT: clouds per forward pass"),
     device: str = typer.Option("cpu", "--device", help="with CHECKPOINT: torch device"),
     max_frames: int = typer.Option(0, "--max-frames", help="with CHECKPOINT: score only the first N frames of the split (0: all)"),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="write the full report (per scene, per group, AP per μ) as JSON"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the full report (per scene, per group, AP per μ) as JSON to this file; '-' prints it on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no table on stdout"),
 ) -> None:
     """GraspNet AP (percent) of a trained model (CHECKPOINT) or of a graspnetAPI dump (--dump DUMP --root ROOT)."""
