@@ -98,7 +98,7 @@ def test_training_task_uses_the_models_point_count(root):
 
     cfg = resolve_config({"strategy": "fedavg", "clients": 2, "rounds": 0}, {"data_root": str(root)}, None)
     asm = Assembled(cfg, None)
-    assert asm.task.num_points == asm.model.num_points == 4096      # the tiny preset's own count, not 20000
+    assert asm.task.num_points == asm.model.num_points == 10000     # the tiny preset's own count, not 20000
 
 
 def test_a_frames_cloud_does_not_depend_on_which_scenes_the_dataset_holds(root):

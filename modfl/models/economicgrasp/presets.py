@@ -30,5 +30,5 @@ PRESETS: dict[str, dict] = {
     "official": dict(_COMMON, planes=(32, 64, 128, 256, 192, 192, 192, 192), init_dim=32),
     "paper": dict(_COMMON, planes=(12, 24, 48, 96, 72, 72, 72, 72), init_dim=12),
     "tiny": dict(_COMMON, planes=(8, 16, 24, 32, 24, 24, 24, 24), init_dim=8, seed_feat_dim=48, crop_dim=48,
-                 head_dim=16, num_points=4096, num_seeds=128),
+                 head_dim=16, num_points=10000, num_seeds=128),
 }
