@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_data.py --preset benchmark --procs 2 --out /tmp/modfl-bench-data
 
 Prints (1) generation wall time of the object library (one-off) and of the scenes, as a ratio to the
-5-minute target, (2) the root's size on disk, (3) GraspNetFrames samples/s at 20000 and 4096 points against the
+5-minute target, (2) the root's size on disk, (3) GraspNetFrames samples/s at 20000 and 10000 points against the
 EconomicGrasp training-step rate measured in the same process (ratio > 1: the loader is not the bottleneck).
 """
 
@@ -67,7 +67,7 @@ def bench_loader(root: Path, args) -> None:
     from modfl.models.economicgrasp.presets import PRESETS
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    for n_points, preset in ((20000, "paper"), (4096, "tiny")):
+    for n_points, preset in ((20000, "paper"), (10000, "tiny")):
         ds = GraspNetFrames(root, split="train", num_points=n_points, augment=True)
         n = min(len(ds), args.loader_samples)
         ds[0]  # warm the per-scene label cache the way a DataLoader worker would after its first sample
