@@ -81,6 +81,7 @@ def train(
     eval_every: Optional[int] = typer.Option(None, "--eval-every", help="evaluate every k rounds (0 = only at end)"),
     seed: Optional[int] = typer.Option(None, help="run seed"),
     device: Optional[str] = typer.Option(None, help="torch device"),
+    transport: Optional[str] = typer.Option(None, help="client transport plugin (default memory)"),
     out_dir: Optional[str] = typer.Option(None, "--out", help="parent directory of run directories (default runs)"),
     name: Optional[str] = typer.Option(None, help="run name"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (a run's config.toml works)"),
@@ -104,7 +105,7 @@ def train(
         extra["modules"] = modules
     flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
              "local_epochs": local_epochs, "budget_gb": budget_gb, "eval_every": eval_every, "seed": seed,
-             "device": device, "out": out_dir, "name": name}
+             "device": device, "transport": transport, "out": out_dir, "name": name}
     display = RunDisplay(out if not as_json else err, quiet=as_json)
     if resume is not None:
         if config is not None:

@@ -43,8 +43,11 @@ RUN_PARAMS: tuple[Param, ...] = (
     Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1)"),
     Param("out", str, "runs", "directory that holds run directories"),
     Param("lr", float, 1e-3, "Adam learning rate (the paper's fixed 0.001)", min=0.0),
+    Param("transport", str, "memory", "client transport plugin (memory, or an installed one; see modfl plugins)"),
 )
-RESUME_MUTABLE = {"rounds", "eval_every", "budget_gb", "device"}
+# the transport cannot change the trajectory (replies are accumulated in client-id order whatever their arrival
+# order), so a run may be resumed on another one
+RESUME_MUTABLE = {"rounds", "eval_every", "budget_gb", "device", "transport"}
 
 
 def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
@@ -86,6 +89,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         if flags.get(k) is not None:
             run_given[k] = flags[k]
     run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
+    plugins.load("transports", run["transport"])          # unknown or broken: one line listing the known ones
 
     sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params}
     given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
@@ -122,7 +126,7 @@ class Assembled:
         mspec = plugins.load("models", config["model"]["name"])
         sspec = plugins.load("strategies", config["strategy"]["name"])
         tspec = plugins.load("tasks", config["task"]["name"])
-        tspec_t = plugins.load("transports", "memory")
+        tspec_t = plugins.load("transports", run.get("transport", "memory"))
         device = run["device"]
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"--device {device}: CUDA is not available on this machine; use --device cpu")

@@ -195,3 +195,30 @@ def test_federation_refuses_duplicate_or_foreign_replies():
     fed.transport.run_phase = dup
     with pytest.raises(RuntimeError, match="unexpected reply from client 0"):
         fed.federation.run()
+
+
+def test_a_transport_plugin_is_selected_by_name_and_gives_the_same_run(monkeypatch):
+    """`--transport NAME` picks a registered transport; one that answers out of order changes nothing (bitwise)."""
+    from modfl.core import plugins
+    from modfl.core.plugins import TransportSpec
+    from modfl.transports.memory import MemoryTransport
+
+    class Reversed(MemoryTransport):
+        def run_phase(self, work):
+            yield from reversed(list(super().run_phase(work)))
+
+    monkeypatch.setitem(plugins._cache, ("transports", "reversed"),
+                        TransportSpec("reversed", "memory, replies in reverse client order", Reversed))
+    ref = toy_federation("adaptive", clients=4, rounds=2, extra={"zeta": 2})
+    ref.federation.run()
+    other = toy_federation("adaptive", clients=4, rounds=2, extra={"zeta": 2}, transport="reversed")
+    assert isinstance(other.transport, Reversed) and other.config["run"]["transport"] == "reversed"
+    other.federation.run()
+    assert states_equal(ref.federation.global_state, other.federation.global_state)
+
+
+def test_unknown_transport_is_a_one_line_error_listing_the_known_ones():
+    from modfl.errors import PluginError
+
+    with pytest.raises(PluginError, match=r"unknown transport 'carrier-pigeon'; known transports: .*memory"):
+        toy_federation("fedavg", transport="carrier-pigeon")
