@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from modfl.core.accumulator import UpdateAccumulator, UpdateRejected, similarity_by_definition
-from modfl.core.transport import Reply, in_client_order
+from modfl.core.federation import Federation
+from modfl.core.transport import Reply
 
 
 def acc_for(modules, shapes, **kw):
@@ -126,7 +127,7 @@ def test_aggregation_is_bitwise_independent_of_arrival_order():
         perm = torch.randperm(12, generator=torch.Generator().manual_seed(perm_seed)).tolist()
         arrived = [replies[i] for i in perm]
         acc = acc_for({"m": ["w"]}, {"w": (1000,)})
-        for r in in_client_order(arrived):
+        for r in Federation._in_order(arrived, tuple(range(12))):
             acc.add(r.client_id, r.num_samples, r.update)
         res = acc.finalize()
         results.append((res.update["w"].clone(), res.similarity["m"]))

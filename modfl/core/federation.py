@@ -11,7 +11,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -164,11 +164,13 @@ class Federation:
         """
         expected = list(clients)
         held: dict[int, Any] = {}
+        received: set[int] = set()
         i = 0
         for reply in replies:
             cid = reply.client_id
-            if cid not in clients or cid in held or cid in expected[:i]:
+            if cid not in clients or cid in received:
                 raise RuntimeError(f"transport returned an unexpected reply from client {cid}")
+            received.add(cid)
             held[cid] = reply
             while i < len(expected) and expected[i] in held:
                 yield held.pop(expected[i])

@@ -109,12 +109,3 @@ class ClientRunner:
         m["loss"] = stats.mean_loss
         m["steps"] = stats.steps
         return Reply(self.client_id, self.num_samples, upd, stats.seconds, m)
-
-
-def in_client_order(replies) -> list[Reply]:
-    """Replies sorted by client id, for transports that receive them in arrival order (file drop, network).
-
-    Floating-point sums depend on order; accumulating in client-id order makes aggregation bitwise independent of which
-    client happened to answer first.
-    """
-    return sorted(replies, key=lambda r: r.client_id)

@@ -17,7 +17,7 @@ from modfl.errors import DataError
 from modfl.grasp import layout
 from modfl.grasp.economic import economic_labels, frame_graspness, object_point_graspness
 from modfl.grasp.fileio import load_npy, load_npz, load_png, save_npy, save_npz
-from modfl.grasp.pointcloud import backproject, workspace_mask
+from modfl.grasp.pointcloud import frame_cloud
 from modfl.grasp.reader import list_frames, list_scenes, read_meta
 
 
@@ -68,10 +68,8 @@ def build_training_labels(root: str | Path, camera: str = "kinect", scene_ids: I
                 depth = load_png(fp["depth"], np.uint16)
                 seg = load_png(fp["label"], np.uint8, shape=depth.shape)
                 meta = read_meta(fp["meta"])
-                cloud = backproject(depth, meta["K"], meta["factor_depth"])
-                mask = depth > 0
-                if remove_outlier:
-                    mask &= workspace_mask(cloud, seg, cam0 @ poses_all[ann])
+                cloud, mask = frame_cloud(depth, seg, meta["K"], meta["factor_depth"],
+                                          cam0 @ poses_all[ann] if remove_outlier else None)
                 # label points of every object, posed in this frame's camera by the meta poses (1-based cls ids)
                 order = {oid + 1: i for i, oid in enumerate(obj_ids)}
                 pts, vals = [], []

@@ -44,6 +44,17 @@ def workspace_mask(cloud: np.ndarray, seg: np.ndarray, cam_to_table: np.ndarray,
     return np.all((pts > lo) & (pts < hi), axis=-1)
 
 
+def frame_cloud(depth: np.ndarray, seg: np.ndarray, K: np.ndarray, factor_depth: float,
+                cam_to_table: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's organised cloud and the mask of the points it keeps: valid depth and, given the camera-to-table
+    pose (upstream's remove_outlier), inside the workspace box. Graspness rows follow exactly this mask."""
+    cloud = backproject(depth, K, factor_depth)
+    mask = depth > 0
+    if cam_to_table is not None:
+        mask &= workspace_mask(cloud, seg, cam_to_table)
+    return cloud, mask
+
+
 def sample_indices(n_available: int, n_points: int, rng: np.random.Generator) -> np.ndarray:
     """Upstream rule: without replacement when possible, else every point once plus random repeats."""
     if n_available <= 0:

@@ -54,7 +54,7 @@ import numpy as np
 from modfl.errors import DataError
 from modfl.grasp import layout
 from modfl.grasp.fileio import load_mat, load_npy, load_npz, load_png
-from modfl.grasp.pointcloud import backproject, sample_indices, workspace_mask
+from modfl.grasp.pointcloud import frame_cloud, sample_indices
 
 NUM_VIEWS = 300
 ECONOMIC_FIELDS: dict[str, tuple | None] = {
@@ -239,15 +239,14 @@ class GraspNetFrames:
         meta = read_meta(paths["meta"])
         scene = self._scene(scene_id)
 
-        cloud = backproject(depth, meta["K"], meta["factor_depth"])
-        mask = depth > 0
+        cam_to_table = None
         if self.remove_outlier:
             poses = scene["camera_poses"]
             if ann_id >= poses.shape[0]:
                 raise DataError(f"{layout.camera_dir(self.root, scene_id, self.camera) / 'camera_poses.npy'}: "
                                 f"has {poses.shape[0]} poses but frame {ann_id} exists")
             cam_to_table = scene["cam0_wrt_table"] @ poses[ann_id]
-            mask &= workspace_mask(cloud, seg, cam_to_table)
+        cloud, mask = frame_cloud(depth, seg, meta["K"], meta["factor_depth"], cam_to_table)
         n_masked = int(mask.sum())
         if n_masked == 0:
             raise DataError(f"{paths['depth']}: no valid point after the depth/workspace mask (empty frame)")

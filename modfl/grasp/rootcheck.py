@@ -187,11 +187,10 @@ def _masked_counts(root: Path, s: int, cam: str, ann: int, depth: np.ndarray, pa
     """Point counts a graspness file may have: the reader's workspace-masked cloud, or all valid depth (no outlier
     removal); empty when the camera poses needed for the workspace mask are unreadable (reported elsewhere)."""
     from modfl.grasp.fileio import load_png
-    from modfl.grasp.pointcloud import backproject, workspace_mask
+    from modfl.grasp.pointcloud import frame_cloud
 
     meta = read_meta(paths["meta"])
     seg = load_png(paths["label"], np.uint8, shape=depth.shape)
-    valid = depth > 0
     cdir = layout.camera_dir(root, s, cam)
     try:
         poses = np.load(cdir / "camera_poses.npy", allow_pickle=False)
@@ -199,8 +198,8 @@ def _masked_counts(root: Path, s: int, cam: str, ann: int, depth: np.ndarray, pa
         cam_to_table = table @ poses[ann]
     except (OSError, ValueError, IndexError):
         return []
-    cloud = backproject(depth, meta["K"], meta["factor_depth"])
-    return [int((valid & workspace_mask(cloud, seg, cam_to_table)).sum()), int(valid.sum())]
+    _, in_workspace = frame_cloud(depth, seg, meta["K"], meta["factor_depth"], cam_to_table)
+    return [int(in_workspace.sum()), int((depth > 0).sum())]
 
 
 def _check_object(root: Path, oid: int, rep: RootReport) -> int:

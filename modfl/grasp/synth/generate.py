@@ -23,7 +23,7 @@ import numpy as np
 from modfl.errors import DataError, UserError
 from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
-from modfl.grasp.pointcloud import backproject, workspace_mask
+from modfl.grasp.pointcloud import frame_cloud
 
 GENERATOR_VERSION = 5
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
@@ -297,8 +297,7 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
         atomic_write_bytes(paths["annotation"], annotation_xml([
             {"obj_id": oid, "pos": Tc[:3, 3], "quat_wxyz": _quat_wxyz(Tc[:3, :3])} for oid, Tc in zip(ids, poses_cam)]))
         # graspness rows follow the reader's mask exactly (depth > 0 and the 2 cm workspace box)
-        cloud = backproject(depth, K, layout.FACTOR_DEPTH)
-        mask = (depth > 0) & workspace_mask(cloud, seg, cam0_wrt_table @ camera_poses[ann])
+        cloud, mask = frame_cloud(depth, seg, K, layout.FACTOR_DEPTH, cam0_wrt_table @ camera_poses[ann])
         lp_cam = label_pts_table @ table_to_cam[:3, :3].T + table_to_cam[:3, 3]
         # float16 halves the largest per-frame file; values are in [0,1] (error < 5e-4) and loaders cast to float32
         save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, obj_graspness).astype(np.float16))
