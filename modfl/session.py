@@ -138,8 +138,8 @@ class Assembled:
         torch.manual_seed(seed)
         self.model = mspec.factory(config["model"]["preset"], **_knobs(config["model"])).to(device)
         task_kwargs = _knobs(config["task"])
-        if mspec.task_hints is not None and _accepts(tspec.factory, "hints"):
-            task_kwargs["hints"] = mspec.task_hints(self.model)
+        if _accepts(tspec.factory, "hints"):
+            task_kwargs["hints"] = model_hints(mspec, self.model)
         self.task = tspec.factory(num_clients=run["clients"], seed=seed, **task_kwargs)
         self.partition = self.model.partition()
         self.partition.validate(self.model.state_dict().keys())
@@ -155,6 +155,14 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             hooks=hooks, config_hash=config_hash(_identity(config)))
+
+
+def model_hints(mspec, model) -> dict:
+    """What a task learns from the built model: the plugin's task_hints plus its collate (ModelSpec.collate)."""
+    hints = dict(mspec.task_hints(model)) if mspec.task_hints is not None else {}
+    if mspec.collate is not None:
+        hints["collate"] = mspec.collate
+    return hints
 
 
 def _accepts(fn, name: str) -> bool:

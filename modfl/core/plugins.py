@@ -45,6 +45,9 @@ class ModelSpec:
     #: facts the task needs from the built model (e.g. EconomicGrasp's points per cloud), passed to the task factory
     #: as `hints=` when the task factory accepts that argument
     task_hints: Callable[[Any], dict] | None = None
+    #: collate(list of samples) -> batch for this model's training_loss; None: the task's own collate. It belongs to
+    #: the model because the batch layout is what the model reads (a second GPD model brings its own).
+    collate: Callable[[list], Any] | None = None
 
 
 @dataclass(frozen=True)

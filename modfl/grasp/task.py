@@ -70,6 +70,7 @@ class GPDTask(Task):
         self.contacts = contacts
         self.camera = camera
         self.num_points = num_points or int(hints.get("num_points", 20000))
+        self._collate = hints.get("collate")
         self.eval_frames = eval_frames
         if data_root:
             self.root = Path(data_root)
@@ -99,8 +100,11 @@ class GPDTask(Task):
         return self._clients[client_id]
 
     def collate(self, samples: list[Any]) -> Any:
-        from modfl.models.economicgrasp.collate import collate
-        return collate(samples)
+        # the batch layout belongs to the model: its plugin declares ModelSpec.collate, which arrives as a hint
+        if self._collate is None:
+            raise ConfigError("the gpd task has no batch layout of its own; the model plugin must declare "
+                              "ModelSpec.collate")
+        return self._collate(samples)
 
     def describe(self) -> dict[str, Any]:
         return {**self.source, "camera": self.camera, "partition": self.partition_mode, "contacts": self.contacts,

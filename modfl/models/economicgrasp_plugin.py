@@ -11,6 +11,11 @@ def build(preset: str = "tiny", **knobs):
     return build_model(preset, **{k: v for k, v in knobs.items() if v is not None})
 
 
+def _collate(samples):
+    from modfl.models.economicgrasp.collate import collate
+    return collate(samples)
+
+
 def _hints(model) -> dict:
     return {"num_points": int(model.num_points)}
 
@@ -33,4 +38,5 @@ PLUGIN = ModelSpec(
               choices=("softmax", "raw"), nullable=True),
     ),
     task_hints=_hints,
+    collate=_collate,
 )
