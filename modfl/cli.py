@@ -70,8 +70,6 @@ def _plugin_help(strategy: str | None, model: str | None) -> None:
 def train(
     ctx: typer.Context,
     strategy: Optional[str] = typer.Option(None, help="strategy plugin (fedavg, iso, static, adaptive, ...)"),
-    zeta: Optional[int] = typer.Option(None, help="adaptive: number of modules trained in phase 2"),
-    modules: Optional[str] = typer.Option(None, help="static: phase-2 modules, e.g. 35 or view,grasp_head"),
     model: Optional[str] = typer.Option(None, help="model plugin"),
     preset: Optional[str] = typer.Option(None, help="model preset"),
     clients: Optional[int] = typer.Option(None, help="number of clients n"),
@@ -98,11 +96,7 @@ def train(
     from modfl.reporting.plots import write_plots
     from modfl.session import resolve_config, resume_run, start_run
 
-    extra = _parse_extra(list(ctx.args))
-    if zeta is not None:
-        extra["zeta"] = zeta
-    if modules is not None:
-        extra["modules"] = modules
+    extra = _parse_extra(list(ctx.args))     # the plugins' own options (--zeta, --modules, --phi, ...)
     flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
              "local_epochs": local_epochs, "budget_gb": budget_gb, "eval_every": eval_every, "seed": seed,
              "device": device, "transport": transport, "out": out_dir, "name": name}

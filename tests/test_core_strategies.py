@@ -141,7 +141,8 @@ def test_frozen_modules_get_no_grad_and_no_optimizer_state(monkeypatch):
 def test_zeta_out_of_range_and_bad_modules():
     with pytest.raises(ConfigError, match="zeta must be in 1..5"):
         toy_federation("adaptive", extra={"zeta": 6})
-    with pytest.raises(ConfigError, match="zeta must be in 1..5"):
+    # the declared lower bound refuses zeta = 0 when the config is resolved, before any model is built
+    with pytest.raises(ConfigError, match="--zeta must be >= 1; got 0"):
         toy_federation("adaptive", extra={"zeta": 0})
     with pytest.raises(ConfigError, match="unknown module 'headz'"):
         toy_federation("static", extra={"modules": "headz"})

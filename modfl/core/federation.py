@@ -19,11 +19,12 @@ from torch import nn
 
 from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.ledger import CommLedger
-from modfl.core.partition import ModulePartition, is_travelling
+from modfl.core.partition import ModulePartition
+from modfl.core.plan import PhasePlan, build_context, plan_phase
 from modfl.core.rundir import (atomic_write_text, load_tensors, save_tensors)
 from modfl.core.seeding import derive_seed, seed_everything
 from modfl.core.statedict import apply_delta
-from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
+from modfl.core.strategy import Phase, PhaseResult, Strategy
 from modfl.core.task import Task
 from modfl.core.transport import PhaseWork, Transport
 from modfl.errors import UserError
@@ -66,35 +67,14 @@ class Federation:
         self.hooks = hooks or Hooks()
         self.config_hash = config_hash
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
-        partition.validate(global_state.keys())
-        self.key_module = {k: partition.module_of(k) for k, v in global_state.items() if is_travelling(v)}
-        key_bytes = {k: global_state[k].numel() * global_state[k].element_size() for k in self.key_module}
-        module_bytes = {m: 0 for m in partition.names}
-        for k, b in key_bytes.items():
-            module_bytes[self.key_module[k]] += b
         self.client_ids = tuple(range(task.num_clients))
-        self.ctx = StrategyContext(
-            partition=partition, module_bytes=module_bytes, key_bytes=key_bytes, key_module=self.key_module,
-            num_clients=task.num_clients,
-            client_samples={c: len(task.client_dataset(c)) for c in self.client_ids},
-            rounds=rounds, local_epochs=local_epochs, seed=seed,
-            key_shapes={k: tuple(global_state[k].shape) for k in self.key_module})
+        self.ctx = build_context(partition, global_state, task.num_clients,
+                                 {c: len(task.client_dataset(c)) for c in self.client_ids}, rounds, local_epochs, seed)
+        self.key_module = dict(self.ctx.key_module)
         strategy.setup(self.ctx)
         self.ledger = CommLedger(self.key_module)
         self.state = RunState(compute_s={c: 0.0 for c in self.client_ids})
         self.metrics_lines: list[dict] = []
-
-    # -- selection helpers ----------------------------------------------------------------------------------------------
-    def _keys(self, modules: tuple[str, ...], explicit: tuple[str, ...] | None) -> tuple[str, ...]:
-        if explicit is not None:
-            bad = [k for k in explicit if k not in self.key_module]
-            if bad:
-                raise ValueError(f"phase names unknown or non-travelling keys: {bad[:3]}")
-            return tuple(explicit)
-        return tuple(self.partition.keys_of(self.global_state, modules))
-
-    def _bytes(self, keys: Sequence[str]) -> int:
-        return int(sum(self.ctx.key_bytes[k] for k in keys))
 
     # -- the loop -----------------------------------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -124,23 +104,19 @@ class Federation:
         phase: Phase | None = self.strategy.begin_round(r)
         pi = 0
         while phase is not None:
-            clients = tuple(sorted(phase.clients if phase.clients is not None else self.client_ids))
-            down_keys = self._keys(phase.download, phase.download_keys)
-            up_keys = self._keys(phase.upload, phase.upload_keys)
-            bc_keys = self._keys(phase.broadcast_after, phase.broadcast_keys)
-            planned = len(clients) * (self._bytes(down_keys) + self._bytes(up_keys) + self._bytes(bc_keys))
-            if self.budget_bytes is not None and self.ledger.total() + planned > self.budget_bytes:
-                self.state.stopped = (f"budget: round {r} phase {phase.name} would move {planned / 1e9:.4f} GB, "
-                                      f"exceeding the {self.budget_bytes / 1e9:g} GB budget")
+            plan = plan_phase(self.ctx, phase, where=f"strategy {self.strategy.label()}, round {r}")
+            if self.budget_bytes is not None and self.ledger.total() + plan.bytes_total > self.budget_bytes:
+                self.state.stopped = (f"budget: round {r} phase {phase.name} would move {plan.bytes_total / 1e9:.4f} "
+                                      f"GB, exceeding the {self.budget_bytes / 1e9:g} GB budget")
                 return False
             if self.hooks.phase_start:
-                self.hooks.phase_start(r, pi, phase, len(clients))
+                self.hooks.phase_start(r, pi, phase, len(plan.clients))
             t0 = time.perf_counter()
-            result = self._run_phase(r, pi, phase, clients, down_keys, up_keys, bc_keys)
+            result = self._run_phase(r, pi, plan)
             line = {
                 "type": "phase", "round": r, "phase_index": pi, "phase": phase.name,
-                "trained": list(phase.train) if phase.train_keys is None else sorted({self.key_module[k] for k in phase.train_keys}),
-                "uploaded": sorted({self.key_module[k] for k in up_keys}, key=self.partition.names.index),
+                "trained": list(plan.trained),
+                "uploaded": list(plan.uploaded),
                 "similarity": result.similarity,
                 "bytes_up": result.bytes_up, "bytes_down": result.bytes_down,
                 "bytes_cum": self.ledger.total(),
@@ -179,13 +155,14 @@ class Federation:
         for cid in sorted(held):
             yield held[cid]
 
-    def _run_phase(self, r, pi, phase, clients, down_keys, up_keys, bc_keys) -> PhaseResult:
-        down = {k: self.global_state[k] for k in down_keys}
+    def _run_phase(self, r: int, pi: int, plan: PhasePlan) -> PhaseResult:
+        phase, clients, up_keys, bc_keys = plan.phase, plan.clients, plan.upload, plan.broadcast
+        down = {k: self.global_state[k] for k in plan.download}
         bytes_down = 0
         if down:
             for c in clients:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
-        work = PhaseWork(r, pi, phase.name, clients, down, tuple(phase.train), phase.train_keys, up_keys,
+        work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
                          phase.local_epochs, phase.upload_values)
         acc = None
         if up_keys:

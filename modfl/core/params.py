@@ -78,3 +78,61 @@ def resolve_params(params: Iterable[Param], given: Mapping[str, Any], where: str
     for p in params:
         out[p.name] = p.coerce(given[p.name], where) if p.name in given else p.default
     return out
+
+
+# -- declaring knobs once --------------------------------------------------------------------------------------------------
+class Knob:
+    """A declared parameter as a class attribute: the one place its name, type, default, help and limits are written.
+
+        class Adaptive(TwoPhase):
+            zeta = Knob(int, 2, "number of modules trained in phase 2", min=1)
+
+    `Configurable.declared_params()` turns the knobs of a class (and its bases, in declaration order) into the `Param`s that
+    become CLI flags and config keys; `Configurable.__init__(**values)` validates values through the same `Param`s and
+    sets them as attributes. So signature, validation, attribute copies and the spec's parameter list cannot drift.
+    """
+
+    def __init__(self, type: type, default: Any, help: str, *, choices: tuple | None = None,
+                 min: float | None = None, max: float | None = None, nullable: bool | None = None):
+        self.spec = (type, default, help, choices, min, max, default is None if nullable is None else nullable)
+        self.name = ""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    @property
+    def param(self) -> Param:
+        type_, default, help_, choices, lo, hi, nullable = self.spec
+        return Param(self.name, type_, default, help_, choices=choices, min=lo, max=hi, nullable=nullable)
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        return obj.__dict__.get(self.name, self.spec[1])
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.name] = value
+
+
+class Configurable:
+    """Mixin for plugin classes whose parameters are `Knob` class attributes (see `Knob`)."""
+
+    #: used in error messages ("strategy adaptive: --zeta must be >= 1")
+    config_where: str = ""
+
+    @classmethod
+    def declared_params(cls) -> tuple[Param, ...]:
+        # the class's own knobs first, then those it inherits (a subclass may redeclare one to change it)
+        seen: dict[str, Param] = {}
+        for klass in cls.__mro__:
+            for name, attr in vars(klass).items():
+                if isinstance(attr, Knob) and name not in seen:
+                    seen[name] = attr.param
+        return tuple(seen.values())
+
+    def configure(self, values: Mapping[str, Any], where: str | None = None) -> dict[str, Any]:
+        """Validate `values` (unknown names and bad values are one-line errors) and set every knob; returns them all."""
+        resolved = resolve_params(self.declared_params(), values, where or self.config_where or type(self).__name__)
+        for k, v in resolved.items():
+            setattr(self, k, v)
+        return resolved

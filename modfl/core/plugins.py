@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Callable
 
-from modfl.core.params import Param
+from modfl.core.params import Configurable, Param
 from modfl.errors import PluginError
 
 GROUPS = {
@@ -25,12 +25,26 @@ GROUPS = {
 BUILTIN_DIST = "modfl"
 
 
+def _derive_params(spec) -> None:
+    """A spec whose factory (or `config`) is a `Configurable` class takes its parameters from the class's knobs, so
+    they are declared once; an explicit `params` tuple is for plugins that declare them by hand."""
+    source = getattr(spec, "config", None) or spec.factory
+    if not spec.params and isinstance(source, type) and issubclass(source, Configurable):
+        object.__setattr__(spec, "params", source.declared_params())
+
+
 @dataclass(frozen=True)
 class StrategySpec:
     name: str
     description: str
     factory: Callable[..., Any]                 # factory(**params) -> Strategy
     params: tuple[Param, ...] = ()
+    #: parses a paper-style method label ("t2", "a3", "m35") into this strategy's parameters, or None if it is not
+    #: one of this strategy's labels (`modfl cost` and experiment suites use it)
+    parse_label: Callable[[str], dict | None] | None = None
+
+    def __post_init__(self):
+        _derive_params(self)
 
 
 @dataclass(frozen=True)
@@ -48,6 +62,11 @@ class ModelSpec:
     #: collate(list of samples) -> batch for this model's training_loss; None: the task's own collate. It belongs to
     #: the model because the batch layout is what the model reads (a second GPD model brings its own).
     collate: Callable[[list], Any] | None = None
+    #: a `Configurable` class whose knobs are the model's parameters (then `params` is derived from it)
+    config: type | None = None
+
+    def __post_init__(self):
+        _derive_params(self)
 
 
 @dataclass(frozen=True)
@@ -59,14 +78,22 @@ class TaskSpec:
     #: run options this task's data suggests (e.g. how many clients its default data supports); the user's flags and
     #: config file still win
     run_defaults: dict = field(default_factory=dict)
+    config: type | None = None
+
+    def __post_init__(self):
+        _derive_params(self)
 
 
 @dataclass(frozen=True)
 class TransportSpec:
     name: str
     description: str
-    factory: Callable[..., Any]
+    factory: Callable[..., Any]                 # factory(**params) -> Transport (see modfl.core.transport)
     params: tuple[Param, ...] = ()
+    config: type | None = None
+
+    def __post_init__(self):
+        _derive_params(self)
 
 
 SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec}

@@ -24,6 +24,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+from modfl.core.params import Configurable
 from modfl.core.partition import ModulePartition
 
 
@@ -97,14 +98,23 @@ class CostEstimate:
     note: str = ""
 
 
-class Strategy(ABC):
-    """Base class for strategies. Subclasses implement begin_round/end_phase; state must be JSON-serialisable."""
+class Strategy(Configurable, ABC):
+    """Base class for strategies. Subclasses implement begin_round/end_phase; state must be JSON-serialisable.
+
+    Parameters are declared once, as `Knob` class attributes (`modfl.core.params`): `Strategy.__init__(**values)`
+    validates them and sets them as attributes, and `StrategySpec` derives the CLI flags and config keys from them.
+    Keyword arguments that are not knobs (a subclass that still lists its parameters in `StrategySpec.params`) are kept
+    in `self.params` as given.
+    """
 
     #: iso-style strategies keep one model per client; evaluation then covers the clients' models.
     evaluates_clients: bool = False
 
     def __init__(self, **params: Any):
-        self.params = params
+        knob_names = {p.name for p in self.declared_params()}
+        declared = self.configure({k: v for k, v in params.items() if k in knob_names},
+                                  f"strategy {type(self).__name__.lower()}")
+        self.params = {**declared, **{k: v for k, v in params.items() if k not in knob_names}}
         self.ctx: StrategyContext | None = None
 
     def setup(self, ctx: StrategyContext) -> None:
@@ -130,10 +140,6 @@ class Strategy(ABC):
     def label(self) -> str:
         """Short method name as the paper writes it (t1, a2, m35, iso, ...)."""
         return type(self).__name__.lower()
-
-
-def all_clients(ctx: StrategyContext) -> tuple[int, ...]:
-    return tuple(range(ctx.num_clients))
 
 
 def modules_bytes(ctx: StrategyContext, modules: Sequence[str]) -> int:

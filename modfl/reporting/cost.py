@@ -6,25 +6,30 @@ plugin name with its defaults.
 
 from __future__ import annotations
 
-import re
+from collections.abc import Mapping
 from typing import Sequence
 
 from modfl.core import plugins
-from modfl.core.partition import is_travelling
-from modfl.core.strategy import StrategyContext
-from modfl.errors import ConfigError
+from modfl.core.plan import build_context
+from modfl.errors import ConfigError, UserError
 
 PAPER_METHODS = ("iso", "t1", "t2", "fedlama", "m1", "m14", "m35", "m45", "m135", "m235", "m245", "m2345", "a3", "a2")
 
 
 def method_strategy(method: str):
-    """(plugin name, params) for a method label."""
-    if m := re.fullmatch(r"t(\d+)", method):
-        return "fedavg", {"tau": int(m.group(1))}
-    if m := re.fullmatch(r"a(\d+)", method):
-        return "adaptive", {"zeta": int(m.group(1))}
-    if m := re.fullmatch(r"m(\d+)", method):
-        return "static", {"modules": m.group(1)}
+    """(plugin name, params) for a method label: a strategy's own name, or a label its spec parses (`parse_label`:
+    fedavg reads t<tau>, adaptive a<zeta>, static m<digits>)."""
+    if method in plugins.names("strategies"):
+        return method, {}
+    for name in plugins.names("strategies"):
+        try:
+            spec = plugins.load("strategies", name)
+        except UserError:
+            continue                      # a broken plugin parses nothing; `modfl plugins` reports it
+        if spec.parse_label is not None:
+            params = spec.parse_label(method)
+            if params is not None:
+                return name, dict(params)
     return method, {}
 
 
@@ -37,17 +42,26 @@ def context_for(model_name: str | None, preset: str | None, clients: int, rounds
     if clients < 1 or rounds < 0:
         raise ConfigError("--clients must be >= 1 and --rounds >= 0")
     model = mspec.factory(preset)
-    part = model.partition()
-    state = model.state_dict()
-    part.validate(state.keys())
-    key_module = {k: part.module_of(k) for k, v in state.items() if is_travelling(v)}
-    key_bytes = {k: state[k].numel() * state[k].element_size() for k in key_module}
-    module_bytes = {m: 0 for m in part.names}
-    for k, b in key_bytes.items():
-        module_bytes[key_module[k]] += b
-    return StrategyContext(partition=part, module_bytes=module_bytes, key_bytes=key_bytes, key_module=key_module,
-                           num_clients=clients, client_samples={c: 1 for c in range(clients)}, rounds=rounds,
-                           local_epochs=1, seed=0, key_shapes={k: tuple(state[k].shape) for k in key_module})
+    # the estimates are closed forms in n; sample counts only weight the mean, so 1 per client is as good as any
+    return build_context(model.partition(), model.state_dict(), clients, _UnitSamples(clients), rounds, 1, 0)
+
+
+class _UnitSamples(Mapping):
+    """{client: 1} for every client without materialising n entries (a dry run may ask for a huge n)."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __getitem__(self, c):
+        if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < self.n:
+            raise KeyError(c)
+        return 1
+
+    def __iter__(self):
+        return iter(range(self.n))
+
+    def __len__(self):
+        return self.n
 
 
 def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None) -> list[dict]:

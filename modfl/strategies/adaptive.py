@@ -7,14 +7,14 @@ largest zeta-subset.
 
 from __future__ import annotations
 
-from itertools import combinations
+import re
 from typing import Mapping
 
-from modfl.core.params import Param
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
-from modfl.core.strategy import CostEstimate, StrategyContext, modules_bytes
+from modfl.core.strategy import CostEstimate, StrategyContext
 from modfl.errors import ConfigError
-from modfl.strategies.twophase import TwoPhase, two_phase_cost
+from modfl.strategies.twophase import TwoPhase, zeta_cost_bounds
 
 
 def top_zeta(similarity: Mapping[str, float], order: tuple[str, ...], zeta: int) -> tuple[str, ...]:
@@ -25,9 +25,7 @@ def top_zeta(similarity: Mapping[str, float], order: tuple[str, ...], zeta: int)
 
 
 class Adaptive(TwoPhase):
-    def __init__(self, zeta: int = 2, tau1: int | None = None, tau2: int | None = None):
-        super().__init__(tau1=tau1, tau2=tau2, zeta=zeta)
-        self.zeta = zeta
+    zeta = Knob(int, 2, "number of slow-converging modules trained in phase 2", min=1)
 
     def setup(self, ctx: StrategyContext) -> None:
         super().setup(ctx)
@@ -42,20 +40,18 @@ class Adaptive(TwoPhase):
         return f"a{self.zeta}"
 
     def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
-        sizes = [modules_bytes(ctx, c) for c in combinations(ctx.modules, min(self.zeta, len(ctx.modules)))]
-        lo, hi = two_phase_cost(ctx, min(sizes)), two_phase_cost(ctx, max(sizes))
-        return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
-                            note="M~ is chosen each round from S_m, so the cost lies between the smallest and the "
-                                 "largest zeta-module subset")
+        return zeta_cost_bounds(ctx, self.zeta)
+
+
+def parse_label(label: str) -> dict | None:
+    """a<zeta> (the paper's a2, a3)."""
+    m = re.fullmatch(r"a(\d+)", label)
+    return {"zeta": int(m.group(1))} if m else None
 
 
 PLUGIN = StrategySpec(
     name="adaptive",
     description="two-phase module-wise FL, phase 2 on the top-zeta modules by cosine similarity (the paper's a2, a3)",
     factory=Adaptive,
-    params=(
-        Param("zeta", int, 2, "number of slow-converging modules trained in phase 2"),
-        Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
-        Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
-    ),
+    parse_label=parse_label,
 )

@@ -8,16 +8,16 @@ C = n|w|(2R + 1). The paper's t1 and t2 are tau = 1 and 2. S_m is computed too (
 
 from __future__ import annotations
 
-from modfl.core.params import Param
+import re
+
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
 from modfl.core.strategy import CostEstimate, Phase, PhaseResult, Strategy, StrategyContext
 
 
 class FedAvg(Strategy):
-    def __init__(self, tau: int | None = None, similarity: bool = True):
-        super().__init__(tau=tau, similarity=similarity)
-        self.tau = tau
-        self.similarity = similarity
+    tau = Knob(int, None, "local epochs per round (default: --local-epochs)", min=1)
+    similarity = Knob(bool, True, "compute module-wise similarity S_m each round (analysis)")
 
     def setup(self, ctx: StrategyContext) -> None:
         super().setup(ctx)
@@ -41,12 +41,15 @@ class FedAvg(Strategy):
         return CostEstimate(c, c, True, "n|w|(2R+1)")
 
 
+def parse_label(label: str) -> dict | None:
+    """t<tau> (the paper's t1, t2)."""
+    m = re.fullmatch(r"t(\d+)", label)
+    return {"tau": int(m.group(1))} if m else None
+
+
 PLUGIN = StrategySpec(
     name="fedavg",
     description="FedAvg: full model every round, tau local epochs (the paper's t1, t2)",
     factory=FedAvg,
-    params=(
-        Param("tau", int, None, "local epochs per round (default: --local-epochs)", min=1, nullable=True),
-        Param("similarity", bool, True, "compute module-wise similarity S_m each round (analysis)"),
-    ),
+    parse_label=parse_label,
 )

@@ -36,7 +36,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from modfl.core.params import Param
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
 from modfl.core.seeding import derive_seed
 from modfl.core.strategy import CostEstimate, Phase, PhaseResult, Strategy, StrategyContext
@@ -150,35 +150,23 @@ def build_layers(ctx: StrategyContext, granularity: str) -> tuple[list[Layer], d
 
 # -- the strategy ---------------------------------------------------------------------------------------------------------------
 class FedLAMA(Strategy):
-    def __init__(self, tau_prime: int | None = None, phi: int = 2, warmup_rounds: int = 6,
-                 include_crossing: bool = True, relax_bias_norm: bool = False, weighted: bool = False,
-                 granularity: str = "tensor", buffers: str = "follow", clients_per_round: int | None = None):
-        super().__init__(tau_prime=tau_prime, phi=phi, warmup_rounds=warmup_rounds, include_crossing=include_crossing,
-                         relax_bias_norm=relax_bias_norm, weighted=weighted, granularity=granularity,
-                         buffers=buffers, clients_per_round=clients_per_round)
-        if not isinstance(phi, int) or phi < 2:
-            raise ConfigError(f"fedlama: --phi {phi!r} is invalid: the interval increase factor must be an integer >= 2 "
-                              "(phi = 1 would never relax a layer; the paper uses 2)")
-        if tau_prime is not None and (not isinstance(tau_prime, int) or tau_prime < 1):
-            raise ConfigError(f"fedlama: --tau-prime {tau_prime!r} is invalid: the base interval must be >= 1 local epoch")
-        if not isinstance(warmup_rounds, int) or warmup_rounds < 0:
-            raise ConfigError(f"fedlama: --warmup-rounds {warmup_rounds!r} is invalid: it must be >= 0 "
-                              "(the official code uses 6)")
-        if granularity not in ("tensor", "module"):
-            raise ConfigError(f"fedlama: --granularity must be tensor or module, not {granularity!r}")
-        if buffers not in ("follow", "local"):
-            raise ConfigError(f"fedlama: --buffers must be follow or local, not {buffers!r}")
-        if clients_per_round is not None and (not isinstance(clients_per_round, int) or clients_per_round < 1):
-            raise ConfigError(f"fedlama: --clients-per-round {clients_per_round!r} must be >= 1")
-        self.tau_prime = tau_prime
-        self.phi = phi
-        self.warmup_rounds = warmup_rounds
-        self.include_crossing = include_crossing
-        self.relax_bias_norm = relax_bias_norm
-        self.weighted = weighted
-        self.granularity = granularity
-        self.buffers = buffers
-        self.clients_per_round = clients_per_round
+    tau_prime = Knob(int, None, "base aggregation interval tau' in local epochs = one round (default: --local-epochs)",
+                     min=1)
+    phi = Knob(int, 2, "interval increase factor: relaxed layers sync every phi rounds (phi = 1 would never relax a "
+               "layer; the paper uses 2)", min=2)
+    warmup_rounds = Knob(int, 6, "no interval adjustment in rounds 1..N (official: 6)", min=0)
+    include_crossing = Knob(bool, True, "relax the layer at which delta crosses 1-lambda (official); "
+                            "--no-include-crossing stops before it")
+    relax_bias_norm = Knob(bool, False, "let biases and norm gamma/beta be relaxed too (official: never)")
+    weighted = Knob(bool, False, "average with sample-count weights instead of the official unweighted mean")
+    granularity = Knob(str, "tensor", "a FedLAMA layer is a state-dict tensor (official) or a modfl module",
+                       choices=("tensor", "module"))
+    buffers = Knob(str, "follow", "BatchNorm statistics: follow their layer's syncs, or stay local (official solver)",
+                   choices=("follow", "local"))
+    clients_per_round = Knob(int, None, "cohort size m, re-sampled every phi rounds (default: all clients)", min=1)
+
+    def __init__(self, **params):
+        super().__init__(**params)
         self.layers: list[Layer] = []
         self.follows: dict[str, tuple[int, ...]] = {}
         self._reset_state()
@@ -372,20 +360,5 @@ PLUGIN = StrategySpec(
     name="fedlama",
     description="FedLAMA: layer-wise aggregation intervals tau' or phi*tau' from the layers' discrepancy (Lee et al.)",
     factory=FedLAMA,
-    params=(
-        Param("tau_prime", int, None, "base aggregation interval tau' in local epochs = one round "
-              "(default: --local-epochs)", min=1, nullable=True),
-        Param("phi", int, 2, "interval increase factor: relaxed layers sync every phi rounds", min=2),
-        Param("warmup_rounds", int, 6, "no interval adjustment in rounds 1..N (official: 6)", min=0),
-        Param("include_crossing", bool, True, "relax the layer at which delta crosses 1-lambda (official); "
-              "--no-include-crossing stops before it"),
-        Param("relax_bias_norm", bool, False, "let biases and norm gamma/beta be relaxed too (official: never)"),
-        Param("weighted", bool, False, "average with sample-count weights instead of the official unweighted mean"),
-        Param("granularity", str, "tensor", "a FedLAMA layer is a state-dict tensor (official) or a modfl module",
-              choices=("tensor", "module")),
-        Param("buffers", str, "follow", "BatchNorm statistics: follow their layer's syncs, or stay local "
-              "(official solver)", choices=("follow", "local")),
-        Param("clients_per_round", int, None, "cohort size m, re-sampled every phi rounds (default: all clients)",
-              min=1, nullable=True),
-    ),
+    parse_label=lambda label: {} if label == "fedlama" else None,
 )

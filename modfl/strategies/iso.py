@@ -5,17 +5,14 @@ Evaluation covers the clients' models (mean and spread). Communication cost is 0
 
 from __future__ import annotations
 
-from modfl.core.params import Param
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
 from modfl.core.strategy import CostEstimate, Phase, PhaseResult, Strategy, StrategyContext
 
 
 class Isolated(Strategy):
     evaluates_clients = True
-
-    def __init__(self, tau: int | None = None):
-        super().__init__(tau=tau)
-        self.tau = tau
+    tau = Knob(int, None, "local epochs per round (default: --local-epochs)", min=1)
 
     def setup(self, ctx: StrategyContext) -> None:
         super().setup(ctx)
@@ -39,5 +36,5 @@ PLUGIN = StrategySpec(
     name="iso",
     description="isolated training: each client alone, no communication (the paper's iso)",
     factory=Isolated,
-    params=(Param("tau", int, None, "local epochs per round (default: --local-epochs)", min=1, nullable=True),),
+    parse_label=lambda label: {} if label == "iso" else None,
 )

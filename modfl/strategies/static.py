@@ -5,9 +5,10 @@
 
 from __future__ import annotations
 
+import re
 from typing import Mapping
 
-from modfl.core.params import Param
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
 from modfl.core.strategy import CostEstimate, StrategyContext, modules_bytes
 from modfl.errors import ConfigError
@@ -15,36 +16,40 @@ from modfl.strategies.twophase import TwoPhase, two_phase_cost
 
 
 class StaticModules(TwoPhase):
-    def __init__(self, modules: str | None = None, tau1: int | None = None, tau2: int | None = None):
-        super().__init__(tau1=tau1, tau2=tau2, modules=modules)
-        if modules is None:
-            raise ConfigError("strategy static needs --modules: 1-based indices or names from `modfl models MODEL` (e.g. --modules 35)")
-        self.modules_spec = modules
+    modules = Knob(str, None, "phase-2 modules: indices (35, m35, 3,5) or names (view,grasp_head)")
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        if self.modules is None:
+            raise ConfigError("strategy static needs --modules: 1-based indices or names from `modfl models MODEL` "
+                              "(e.g. --modules 35)")
         self.chosen: tuple[str, ...] = ()
 
     def setup(self, ctx: StrategyContext) -> None:
         super().setup(ctx)
-        self.chosen = ctx.partition.resolve(self.modules_spec)
+        self.chosen = ctx.partition.resolve(self.modules)
 
     def select(self, r: int, similarity: Mapping[str, float]) -> tuple[str, ...]:
         return self.chosen
 
     def label(self) -> str:
-        return self.ctx.partition.notation(self.chosen) if self.ctx else f"m{self.modules_spec}"
+        return self.ctx.partition.notation(self.chosen) if self.ctx else f"m{self.modules}"
 
     def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
-        chosen = ctx.partition.resolve(self.modules_spec)
+        chosen = ctx.partition.resolve(self.modules)
         c = two_phase_cost(ctx, modules_bytes(ctx, chosen))
         return CostEstimate(c, c, True, "2nR(|w|+|w[M~]|)+n|w|")
+
+
+def parse_label(label: str) -> dict | None:
+    """m<digits> (the paper's m35, m235, ...): the 1-based module indices of phase 2."""
+    m = re.fullmatch(r"m(\d+)", label)
+    return {"modules": m.group(1)} if m else None
 
 
 PLUGIN = StrategySpec(
     name="static",
     description="two-phase module-wise FL with a fixed phase-2 module set (the paper's m-methods, e.g. m35)",
     factory=StaticModules,
-    params=(
-        Param("modules", str, None, "phase-2 modules: indices (35, m35, 3,5) or names (view,grasp_head)", nullable=True),
-        Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
-        Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
-    ),
+    parse_label=parse_label,
 )

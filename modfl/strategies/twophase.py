@@ -13,15 +13,21 @@ Only round 0's first phase sends the full w^0 down. Bytes: C = 2nR(|w| + |w[M~]|
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import Mapping
+from typing import Mapping, Sequence
 
+from modfl.core.params import Knob
 from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
 
 
 class TwoPhase(Strategy):
-    def __init__(self, tau1: int | None = None, tau2: int | None = None, **params):
-        super().__init__(tau1=tau1, tau2=tau2, **params)
-        self.tau1, self.tau2 = tau1, tau2
+    """Subclasses implement `select` and declare their own knobs as class attributes (see `modfl.core.params.Knob`);
+    `tau1`/`tau2` are inherited."""
+
+    tau1 = Knob(int, None, "phase-1 local epochs (default: --local-epochs)", min=1)
+    tau2 = Knob(int, None, "phase-2 local epochs (default: --local-epochs)", min=1)
+
+    def __init__(self, **params):
+        super().__init__(**params)
         self.history: list[dict] = []      # per round: S_m and the selected set (for reports and resume)
 
     def setup(self, ctx: StrategyContext) -> None:
@@ -53,6 +59,31 @@ class TwoPhase(Strategy):
         self.history = list(state.get("history", []))
 
 
-def two_phase_cost(ctx: StrategyContext, selected_bytes: int) -> int:
+def two_phase_cost(ctx: StrategyContext, selected_bytes: int | Sequence[int]) -> int:
+    """C = 2nR(|w| + |w[M~]|) + n|w| for a fixed selection of `selected_bytes` bytes, or, given one size per round
+    (a selection that changes every round), C = 2n sum_r (|w| + |w[M~^r]|) + n|w|."""
     n, w, R = ctx.num_clients, ctx.model_bytes, ctx.rounds
-    return 2 * n * R * (w + selected_bytes) + n * w
+    if isinstance(selected_bytes, int):
+        return 2 * n * R * (w + selected_bytes) + n * w
+    sizes = list(selected_bytes)
+    if len(sizes) != R:
+        raise ValueError(f"two_phase_cost: {len(sizes)} per-round sizes given for {R} rounds")
+    return 2 * n * (R * w + sum(sizes)) + n * w
+
+
+def zeta_subset_bytes(ctx: StrategyContext, zeta: int) -> tuple[int, int]:
+    """(smallest, largest) bytes of any zeta-module subset: the sums of the zeta smallest and the zeta largest
+    modules (a sort, O(M log M), instead of enumerating C(M, zeta) subsets)."""
+    sizes = sorted(ctx.module_bytes[m] for m in ctx.modules)
+    z = min(zeta, len(sizes))
+    return sum(sizes[:z]), sum(sizes[len(sizes) - z:])
+
+
+def zeta_cost_bounds(ctx: StrategyContext, zeta: int):
+    """The cost bound of a two-phase method whose phase 2 trains some zeta modules chosen per round."""
+    from modfl.core.strategy import CostEstimate
+    lo_b, hi_b = zeta_subset_bytes(ctx, zeta)
+    lo, hi = two_phase_cost(ctx, lo_b), two_phase_cost(ctx, hi_b)
+    return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
+                        note="M~ is chosen each round, so the cost lies between the smallest and the largest "
+                             f"{zeta}-module subset")

@@ -22,13 +22,12 @@ import torch
 
 from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.partition import ModulePartition
+from modfl.core.plan import PhaseError, PhasePlan, plan_phase
 from modfl.core.seeding import derive_seed
 from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
 from modfl.testing.harness import context_from_state
 from modfl.testing.violation import Findings, short
 
-_MODULE_FIELDS = ("train", "upload", "download", "broadcast_after")
-_KEY_FIELDS = ("train_keys", "upload_keys", "download_keys", "broadcast_keys")
 
 
 @dataclass(frozen=True)
@@ -102,7 +101,7 @@ class StrategyDriver:
             resolved = self._resolve(phase, where)
             if resolved is None:
                 return None
-            rec, result = self._simulate(r, pi, phase, *resolved)
+            rec, result = self._simulate(r, pi, phase, *resolved[1:], plan=resolved[0])
             records.append(rec)
             where = f"end_phase({r}, {phase.name!r})"
             phase = strategy.end_phase(r, phase, result)
@@ -110,86 +109,22 @@ class StrategyDriver:
         return records
 
     def _resolve(self, phase, where: str):
-        f = self.findings
-        if not isinstance(phase, Phase):
-            f.add(f"{where} returned {type(phase).__name__}; it must return a modfl.core.strategy.Phase (or None to "
-                  "end the round)")
+        """The phase's plan (the loop's own `plan_phase`), its problems turned into findings; None when fatal."""
+        try:
+            plan = plan_phase(self.ctx, phase, where)
+        except PhaseError as e:
+            for p in e.problems:
+                self.findings.add(p)
             return None
-        names = self.partition.names
-        fatal = False
-        if not isinstance(phase.name, str) or not phase.name:
-            f.add(f"{where}: phase name {phase.name!r} must be a non-empty string")
-        for fld in _MODULE_FIELDS:
-            val = getattr(phase, fld)
-            if isinstance(val, str):
-                f.add(f"{where}: phase {phase.name!r} has {fld}={val!r}, a string; give a tuple of module names, "
-                      f"e.g. ({val!r},)")
-                fatal = True
-                continue
-            if not isinstance(val, (tuple, list)):
-                f.add(f"{where}: phase {phase.name!r} has {fld} of type {type(val).__name__}; give a tuple of names")
-                fatal = True
-                continue
-            unknown = [m for m in val if m not in names]
-            if unknown:
-                f.add(f"{where}: phase {phase.name!r} names unknown module(s) in {fld}: {short(unknown)}; "
-                      f"this model's modules are {', '.join(names)}")
-                fatal = True
-            dup = sorted({m for m in val if list(val).count(m) > 1})
-            if dup:
-                f.add(f"{where}: phase {phase.name!r} lists module(s) {', '.join(map(str, dup))} twice in {fld}")
-        for fld in _KEY_FIELDS:
-            val = getattr(phase, fld)
-            if val is None:
-                continue
-            if isinstance(val, str) or not isinstance(val, (tuple, list)):
-                f.add(f"{where}: phase {phase.name!r} has {fld}={val!r}; give None or a tuple of state-dict keys")
-                fatal = True
-                continue
-            bad = [k for k in val if k not in self.template]
-            if bad:
-                f.add(f"{where}: phase {phase.name!r} names unknown or integer (non-travelling) keys in {fld}: "
-                      f"{short(bad)}")
-                fatal = True
-            if len(set(val)) != len(val):
-                f.add(f"{where}: phase {phase.name!r} lists some keys twice in {fld}")
-        if isinstance(phase.local_epochs, bool) or not isinstance(phase.local_epochs, int) or phase.local_epochs < 1:
-            f.add(f"{where}: phase {phase.name!r} has local_epochs={phase.local_epochs!r}; it must be an int >= 1")
-        if phase.weighting not in ("samples", "uniform"):
-            f.add(f"{where}: phase {phase.name!r} has weighting={phase.weighting!r}; use 'samples' or 'uniform'")
-            fatal = True
-        n = self.ctx.num_clients
-        clients = tuple(range(n)) if phase.clients is None else phase.clients
-        if phase.clients is not None:
-            if isinstance(clients, (str, bytes)) or not isinstance(clients, (tuple, list)) or not clients:
-                f.add(f"{where}: phase {phase.name!r} has clients={phase.clients!r}; give None (every client) or a "
-                      "non-empty tuple of client ids")
-                fatal = True
-            else:
-                bad = [c for c in clients if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < n]
-                if bad or len(set(clients)) != len(clients):
-                    f.add(f"{where}: phase {phase.name!r} has clients={tuple(clients)!r}; ids must be distinct ints "
-                          f"in 0..{n - 1}")
-                    fatal = True
-        if fatal:
-            return None
-        keys = {m: self._keys(getattr(phase, m), getattr(phase, k)) for m, k in zip(_MODULE_FIELDS, _KEY_FIELDS)}
-        trained = {self.ctx.key_module[k] for k in keys["train"]} if phase.train_keys is not None else set(phase.train)
-        uploaded = {self.ctx.key_module[k] for k in keys["upload"]}
-        idle = sorted(uploaded - trained, key=names.index)
-        if idle:
-            f.add(f"{where}: phase {phase.name!r} uploads module(s) it does not train: {', '.join(idle)}; their "
-                  "update is exactly zero, so the bytes carry nothing - add them to train or drop them from upload")
-        if phase.similarity and not keys["upload"]:
-            f.add(f"{where}: phase {phase.name!r} asks for similarity but uploads nothing; S_m needs uploaded updates")
-        return tuple(sorted(clients)), keys, trained
+        for w in plan.warnings:
+            self.findings.add(w)
+        keys = {"train": plan.train if plan.train is not None else
+                tuple(k for k, m in self.ctx.key_module.items() if m in set(plan.trained)),
+                "upload": plan.upload, "download": plan.download, "broadcast_after": plan.broadcast}
+        return plan, plan.clients, keys, set(plan.trained)
 
-    def _keys(self, modules, explicit) -> tuple[str, ...]:
-        if explicit is not None:
-            return tuple(explicit)
-        return tuple(k for k in self.template if self.ctx.key_module[k] in set(modules))
-
-    def _simulate(self, r: int, pi: int, phase: Phase, clients, keys, trained) -> tuple[PhaseRecord, PhaseResult]:
+    def _simulate(self, r: int, pi: int, phase: Phase, clients, keys, trained,
+                  plan: PhasePlan) -> tuple[PhaseRecord, PhaseResult]:
         f = self.findings
         down, up, bc = keys["download"], keys["upload"], keys["broadcast_after"]
         for c in clients:
@@ -215,8 +150,7 @@ class StrategyDriver:
             for k, mod in self.ctx.key_module.items():
                 if mod in trained:
                     self._client[c][k] = None
-        bytes_down = len(clients) * (self._nbytes(down) + self._nbytes(bc))
-        bytes_up = len(clients) * self._nbytes(up)
+        bytes_down, bytes_up = plan.bytes_down, plan.bytes_up
         update, similarity, weights, sqw, sqm = {}, {}, {}, {}, {}
         if up:
             groups: dict[str, list[str]] = {}
@@ -246,9 +180,6 @@ class StrategyDriver:
                              update=update, key_sq_norm_weighted=sqw, key_sq_norm_mean=sqm, bytes_up=bytes_up,
                              bytes_down=bytes_down, client_metrics=metrics)
         return PhaseRecord(r, pi, phase, bytes_up, bytes_down), result
-
-    def _nbytes(self, keys) -> int:
-        return int(sum(self.ctx.key_bytes[k] for k in keys))
 
     def _updates(self, r: int, pi: int, c: int, keys) -> dict[str, torch.Tensor]:
         """Client c's synthetic update: a module-specific mix of a direction shared by all clients and its own noise."""

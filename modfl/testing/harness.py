@@ -15,7 +15,8 @@ from torch import nn
 
 from modfl.core import plugins
 from modfl.core.federation import Federation
-from modfl.core.partition import ModulePartition, is_travelling
+from modfl.core.partition import ModulePartition
+from modfl.core.plan import build_context
 from modfl.core.strategy import Strategy, StrategyContext
 from modfl.core.task import Task
 from modfl.core.transport import ClientRunner
@@ -24,17 +25,10 @@ from modfl.core.transport import ClientRunner
 def context_from_state(partition: ModulePartition, state: Mapping[str, torch.Tensor], num_clients: int,
                        rounds: int, local_epochs: int = 1, client_samples: Mapping[int, int] | None = None,
                        seed: int = 0) -> StrategyContext:
-    """The StrategyContext the federation would hand a strategy for this model state (sizes, keys, modules)."""
-    partition.validate(state.keys())
-    key_module = {k: partition.module_of(k) for k, v in state.items() if is_travelling(v)}
-    key_bytes = {k: state[k].numel() * state[k].element_size() for k in key_module}
-    module_bytes = {m: 0 for m in partition.names}
-    for k, b in key_bytes.items():
-        module_bytes[key_module[k]] += b
+    """The StrategyContext the federation would hand a strategy for this model state (the same constructor,
+    `modfl.core.plan.build_context`); client sample counts default to 10 + 3c."""
     samples = dict(client_samples) if client_samples is not None else {c: 10 + 3 * c for c in range(num_clients)}
-    return StrategyContext(partition=partition, module_bytes=module_bytes, key_bytes=key_bytes, key_module=key_module,
-                           num_clients=num_clients, client_samples=samples, rounds=rounds,
-                           local_epochs=local_epochs, seed=seed)
+    return build_context(partition, state, num_clients, samples, rounds, local_epochs, seed)
 
 
 def context_for_model(model: nn.Module, num_clients: int = 4, rounds: int = 4, local_epochs: int = 1,

@@ -69,7 +69,7 @@ def test_zero_reference_scores_zero():
 
 
 def test_bad_parameters_are_one_line_errors():
-    with pytest.raises(ConfigError, match="--score 'l1' is not known; use one of relative, rms"):
+    with pytest.raises(ConfigError, match="--score must be one of relative, rms; got 'l1'"):
         NormSelect(score="l1")
     s = NormSelect(zeta=9)
     with pytest.raises(ConfigError, match=r"--zeta 9 is out of range: this model has 3 modules"):

@@ -17,16 +17,15 @@ Cost as for any two-phase method: 2nR(|w| + |w[M~]|) + n|w|, bounded by the smal
 from __future__ import annotations
 
 import math
-from itertools import combinations
 from typing import Mapping
 
 import torch
 
-from modfl.core.params import Param
+from modfl.core.params import Knob
 from modfl.core.plugins import StrategySpec
-from modfl.core.strategy import CostEstimate, Phase, PhaseResult, StrategyContext, modules_bytes
+from modfl.core.strategy import CostEstimate, Phase, PhaseResult, StrategyContext
 from modfl.errors import ConfigError
-from modfl.strategies.twophase import TwoPhase, two_phase_cost
+from modfl.strategies.twophase import TwoPhase, zeta_cost_bounds
 
 SCORES = ("relative", "rms")
 
@@ -50,12 +49,14 @@ def top_by_score(scores: Mapping[str, float], order: tuple[str, ...], zeta: int)
 
 
 class NormSelect(TwoPhase):
-    def __init__(self, zeta: int = 2, score: str = "relative", tau1: int | None = None, tau2: int | None = None):
-        super().__init__(tau1=tau1, tau2=tau2, zeta=zeta, score=score)
-        if score not in SCORES:
-            raise ConfigError(f"--score {score!r} is not known; use one of {', '.join(SCORES)}")
-        self.zeta = zeta
-        self.score = score
+    # parameters are declared once, as knobs: they become --zeta/--score flags and config keys, and are validated
+    # before __init__ runs (tau1/tau2 come from TwoPhase)
+    zeta = Knob(int, 2, "number of modules trained in phase 2", min=1)
+    score = Knob(str, "relative", "module score: relative (to the first round's norm) or rms (per parameter)",
+                 choices=SCORES)
+
+    def __init__(self, **params):
+        super().__init__(**params)
         self.reference: dict[str, float] = {}       # ||G_m^{r0}||, fixed once set
         self._scores: dict[str, float] = {}
 
@@ -96,22 +97,11 @@ class NormSelect(TwoPhase):
         return f"n{self.zeta}" + ("" if self.score == "relative" else "-rms")
 
     def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
-        sizes = [modules_bytes(ctx, c) for c in combinations(ctx.modules, min(self.zeta, len(ctx.modules)))]
-        lo, hi = two_phase_cost(ctx, min(sizes)), two_phase_cost(ctx, max(sizes))
-        return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
-                            note="M~ is chosen each round from update norms, so the cost lies between the smallest "
-                                 "and the largest zeta-module subset")
+        return zeta_cost_bounds(ctx, self.zeta)
 
 
 PLUGIN = StrategySpec(
     name="normselect",
     description="two-phase module-wise FL, phase 2 on the top-zeta modules by aggregate update norm (example plugin)",
     factory=NormSelect,
-    params=(
-        Param("zeta", int, 2, "number of modules trained in phase 2", min=1),
-        Param("score", str, "relative", "module score: relative (to the first round's norm) or rms (per parameter)",
-              choices=SCORES),
-        Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
-        Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
-    ),
 )
