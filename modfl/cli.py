@@ -93,8 +93,7 @@ def train(
         _plugin_help(strategy, model)
         raise typer.Exit(0)
     from modfl.reporting.progress import RunDisplay
-    from modfl.reporting.plots import write_plots
-    from modfl.session import resolve_config, resume_run, start_run
+    from modfl.session import finish_run, resolve_config, resume_run, start_run
 
     extra = _parse_extra(list(ctx.args))     # the plugins' own options (--zeta, --modules, --phi, ...)
     flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
@@ -110,14 +109,9 @@ def train(
         asm, run_dir = start_run(cfg, hooks=display.hooks())
     fed = asm.federation
     with display.live(total_rounds=fed.rounds, start_round=fed.state.next_round, clients=len(fed.client_ids)):
-        summary = fed.run()
-    fed.save_final()
-    summary.update({"model": asm.config["model"]["name"], "preset": asm.config["model"]["preset"],
-                    "run_dir": str(run_dir)})
-    from modfl.core.rundir import atomic_write_text
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=1))
-    atomic_write_text(run_dir / "ledger.csv", fed.ledger.to_csv())
-    write_plots(run_dir, fed.metrics_lines, fed.ledger, asm.partition.names, asm.task.primary_metric)
+        fed.run()
+    # the same ending as modfl.train(): final model and ledger, summary.json, plots
+    summary = finish_run(asm, run_dir)
     if as_json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
@@ -223,25 +217,26 @@ def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
     out.print(t)
 
 
-def _mount_optional() -> None:
-    """Sub-apps from other parts of modfl (data, eval) - mounted when present."""
-    import importlib
-    for mod, name, help_ in (("modfl.grasp.data_cli", "data", "GraspNet-format data: check a root, synthesise one"),
-                             ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation")):
+def _mount_commands() -> None:
+    """Commands contributed through the `modfl.commands` entry-point group (the GPD task's data/eval/... and any
+    plugin's). A broken one is left out here; `modfl plugins` shows its error."""
+    from modfl.core import plugins
+    taken = {c.name for c in app.registered_commands} | {g.name for g in app.registered_groups}
+    for name in plugins.names("commands"):
+        if name in taken:
+            continue
         try:
-            module = importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith(mod.rsplit(".", 1)[0]):
-                continue
-            raise
-        if hasattr(module, "command"):  # a single command: a positional argument cannot sit on a group
-            app.command(name=name, help=help_)(module.command)
+            spec = plugins.load("commands", name)
+        except UserError:
+            continue
+        if spec.command is not None:  # a single command: a positional argument cannot sit on a group
+            app.command(name=name, help=spec.description)(spec.command)
         else:
-            app.add_typer(module.app, name=name, help=help_)
+            app.add_typer(spec.typer_app, name=name, help=spec.description)
 
 
 def main() -> None:
-    _mount_optional()
+    _mount_commands()
     try:
         app(standalone_mode=False)
     except UserError as e:

@@ -24,7 +24,7 @@ import torch
 from modfl.core import plugins
 from modfl.core.federation import Federation, Hooks
 from modfl.core.params import Param, resolve_params
-from modfl.core.rundir import config_hash, dump_toml, load_toml, new_run_dir, atomic_write_text
+from modfl.core.rundir import RunDir, config_hash, load_toml
 from modfl.core.transport import ClientRunner
 from modfl.errors import ConfigError, UserError
 
@@ -57,11 +57,14 @@ def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
     return {"strategy": sspec.params, "model": mspec.params, "task": tspec.params}
 
 
-def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_file: Path | None) -> dict:
-    """Merge defaults, the config file and flags into a validated, fully resolved config."""
+def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_file: Path | None,
+                   data: Mapping[str, Any] | None = None) -> dict:
+    """Merge defaults, the config file (or `data`, a dict in its layout) and flags into a validated, resolved config."""
     base: dict[str, dict] = {"run": {}, "model": {}, "strategy": {}, "task": {}}
     if config_file is not None:
         data = load_toml(config_file)
+    if data is not None:
+        config_file = config_file or Path("config")
         unknown = [k for k in data if k not in base]
         if unknown:
             raise ConfigError(f"{config_file}: unknown section(s) {', '.join(unknown)}; "
@@ -136,7 +139,7 @@ class Assembled:
             raise ConfigError(f"--device {device!r} is not a torch device (try cpu or cuda)") from None
         seed = run["seed"]
         torch.manual_seed(seed)
-        self.model = mspec.factory(config["model"]["preset"], **_knobs(config["model"])).to(device)
+        self.model = plugins.build_model(config["model"])[1].to(device)
         task_kwargs = _knobs(config["task"])
         hints = model_hints(mspec, self.model)
         if hints and _accepts(tspec.factory, "hints"):
@@ -183,27 +186,27 @@ def start_run(config: dict, hooks: Hooks | None = None) -> tuple[Assembled, Path
     sspec_label = config["strategy"]["name"]
     name = run["name"] or f"{sspec_label}-{config['model']['name']}"
     date = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    run_dir = new_run_dir(Path(run["out"]), name, date)
+    rd = RunDir.create(Path(run["out"]), name, date)
     try:
-        asm = Assembled(config, run_dir, hooks)
+        asm = Assembled(config, rd, hooks)
     except BaseException:
         # nothing was trained: do not leave an empty run directory behind
-        shutil.rmtree(run_dir, ignore_errors=True)
+        shutil.rmtree(rd.path, ignore_errors=True)
         raise
-    atomic_write_text(run_dir / "config.toml", dump_toml(config))
+    rd.write_config(config)
     desc = asm.task.describe()
     if desc:  # e.g. which scenes each client holds
-        atomic_write_text(run_dir / "data.json", json.dumps(desc, indent=1))
-    return asm, run_dir
+        rd.write_json(rd.data, desc)
+    return asm, rd.path
 
 
 def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any],
                hooks: Hooks | None = None) -> tuple[Assembled, Path]:
-    run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.toml"
+    rd = RunDir(run_dir)
+    run_dir, cfg_path = rd.path, rd.config
     if not cfg_path.exists():
         raise UserError(f"--resume {run_dir}: no config.toml there; is this a modfl run directory?")
-    if not (run_dir / "checkpoints" / "latest.json").exists():
+    if not rd.latest.exists():
         raise UserError(f"--resume {run_dir}: the run has no checkpoint yet (it stopped before its first round "
                         "completed); start it again instead")
     stored = load_toml(cfg_path)
@@ -226,8 +229,54 @@ def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any]
     config = resolve_config({}, {}, cfg_path)
     for k, v in changed.items():
         config["run"][k] = v
-    asm = Assembled(config, run_dir, hooks)
+    asm = Assembled(config, rd, hooks)
     asm.federation.resume()
     if changed:
-        atomic_write_text(cfg_path, dump_toml(config))
+        rd.write_config(config)
     return asm, run_dir
+
+
+def finish_run(asm: Assembled, run_dir: Path) -> dict:
+    """Everything a run writes once its rounds are done: final model and ledger, summary.json, plots; the summary."""
+    from modfl.reporting.plots import write_plots
+    fed = asm.federation
+    fed.save_final()
+    summary = fed.summary()
+    summary.update({"model": asm.config["model"]["name"], "preset": asm.config["model"]["preset"],
+                    "run_dir": str(run_dir)})
+    rd = RunDir(run_dir)
+    rd.write_json(rd.summary, summary)
+    write_plots(run_dir, fed.metrics_lines, fed.ledger, asm.partition.names, asm.task.primary_metric)
+    return summary
+
+
+def train(config: Mapping[str, Any] | str | Path, *, resume: str | Path | None = None,
+          hooks: Hooks | None = None, on_start=None) -> dict:
+    """Run a federation from a config and return its summary; what `modfl train --config` does, minus the display.
+
+    `config` is a dict in the config-file layout (`[run]`, `[model]`, `[strategy]`, `[task]`: missing keys take
+    their defaults, unknown ones are refused) or the path of such a TOML file, e.g. a run's own `config.toml`.
+    `resume` continues the run directory given instead (then `config` must be None). `on_start(asm, run_dir)` is
+    called once the run directory exists, before training.
+    """
+    if resume is not None:
+        if config is not None:
+            raise ConfigError("resume takes the run's own config.toml; do not pass a config with it")
+        asm, run_dir = resume_run(Path(resume), {}, {}, hooks=hooks)
+    else:
+        if isinstance(config, (str, Path)):
+            cfg = resolve_config({}, {}, Path(config))
+        else:
+            cfg = resolve_config_dict(config)
+        asm, run_dir = start_run(cfg, hooks=hooks)
+    if on_start is not None:
+        on_start(asm, run_dir)
+    asm.federation.run()
+    return finish_run(asm, run_dir)
+
+
+def resolve_config_dict(data: Mapping[str, Any]) -> dict:
+    """`resolve_config` for a config given as a dict in the config-file layout."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config must be a dict in the config-file layout or a TOML path, not {type(data).__name__}")
+    return resolve_config({}, {}, None, data=data)

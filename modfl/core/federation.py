@@ -21,7 +21,7 @@ from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition
 from modfl.core.plan import PhasePlan, build_context, plan_phase
-from modfl.core.rundir import (atomic_write_text, load_tensors, save_tensors)
+from modfl.core.rundir import RunDir, atomic_write_text, load_tensors, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
 from modfl.core.statedict import apply_delta
 from modfl.core.strategy import Phase, PhaseResult, Strategy
@@ -61,7 +61,8 @@ class Federation:
         self.global_state = global_state
         self.rounds = rounds
         self.seed = seed
-        self.run_dir = Path(run_dir) if run_dir else None
+        self.rundir = (run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)) if run_dir else None
+        self.run_dir = self.rundir.path if self.rundir else None
         self.eval_every = eval_every
         self.budget_bytes = budget_bytes
         self.hooks = hooks or Hooks()
@@ -245,23 +246,22 @@ class Federation:
     # -- persistence ---------------------------------------------------------------------------------------------------------
     def _log(self, line: dict) -> None:
         self.metrics_lines.append(line)
-        if self.run_dir is not None:
-            with open(self.run_dir / "metrics.jsonl", "a", encoding="utf-8") as f:
-                f.write(json.dumps(line) + "\n")
+        if self.rundir is not None:
+            self.rundir.append_metrics(line)
 
     def _checkpoint(self, r: int) -> None:
-        if self.run_dir is None:
+        if self.rundir is None:
             return
-        ck = self.run_dir / "checkpoints"
+        rd = self.rundir
         meta = {"round": str(r), "partition": self.partition.to_json(), "config_hash": self.config_hash,
                 "format": "modfl-checkpoint-1"}
-        gpath, cpath = ck / f"round_{r:04d}.safetensors", ck / f"round_{r:04d}.clients.safetensors"
+        gpath, cpath = rd.round_files(r)
         save_tensors(gpath, self.global_state, meta)
         states = self.transport.client_states()
         if states is not None:
             flat = {f"{cid}/{k}": v for cid, st in states.items() for k, v in st.items()}
             save_tensors(cpath, flat, meta)
-        atomic_write_text(self.run_dir / "ledger.csv", self.ledger.to_csv())
+        atomic_write_text(rd.ledger, self.ledger.to_csv())
         info = {
             "round": r, "next_round": self.state.next_round, "global": gpath.name,
             "clients": cpath.name if states is not None else None,
@@ -269,28 +269,26 @@ class Federation:
             "wall_s": self.state.wall_s, "last_eval": self.state.last_eval, "config_hash": self.config_hash,
             "ledger_rows": len(self.ledger.rows),
         }
-        atomic_write_text(ck / "latest.json", json.dumps(info, indent=1))
-        for old in ck.glob("round_*.safetensors"):
+        rd.write_json(rd.latest, info)
+        for old in rd.checkpoints.glob("round_*.safetensors"):
             if not old.name.startswith(f"round_{r:04d}."):
                 old.unlink(missing_ok=True)
 
     def resume(self) -> int:
         """Restore the latest checkpoint of run_dir; returns the next round to run."""
-        assert self.run_dir is not None
-        ck = self.run_dir / "checkpoints" / "latest.json"
+        assert self.rundir is not None
+        rd = self.rundir
+        ck = rd.latest
         if not ck.exists():
             # killed during round 0: start over, keeping only the (deterministic) evaluation of the untrained model
-            mpath = self.run_dir / "metrics.jsonl"
-            if mpath.exists():
-                kept = [ln for ln in mpath.read_text().splitlines() if ln.strip() and json.loads(ln)["round"] < 0]
-                atomic_write_text(mpath, "".join(ln + "\n" for ln in kept))
-                self.metrics_lines = [json.loads(ln) for ln in kept]
+            self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] < 0]
+            rd.rewrite_metrics(self.metrics_lines)
             return 0
         info = json.loads(ck.read_text())
         if info.get("config_hash") != self.config_hash:
             raise UserError(f"{self.run_dir}: config.toml no longer matches the run's checkpoints (it was edited); "
                             "restore it or start a new run")
-        gstate, meta = load_tensors(self.run_dir / "checkpoints" / info["global"])
+        gstate, meta = load_tensors(rd.checkpoints / info["global"])
         if ModulePartition.from_json(meta.get("partition", "[]")) != self.partition:
             raise UserError(f"{self.run_dir}: the checkpoint's module partition differs from this model's; "
                             "resume with the same model and preset")
@@ -300,7 +298,7 @@ class Federation:
                                 "resume with the same model and preset")
             v.copy_(gstate[k])
         if info.get("clients"):
-            flat, _ = load_tensors(self.run_dir / "checkpoints" / info["clients"])
+            flat, _ = load_tensors(rd.checkpoints / info["clients"])
             states: dict[int, dict[str, torch.Tensor]] = {}
             for fk, v in flat.items():
                 cid, k = fk.split("/", 1)
@@ -310,16 +308,11 @@ class Federation:
         self.state = RunState(next_round=info["next_round"],
                               compute_s={int(k): v for k, v in info["compute_s"].items()},
                               wall_s=info["wall_s"], last_eval=info.get("last_eval"))
-        led_path = self.run_dir / "ledger.csv"
-        self.ledger = CommLedger.from_csv(led_path.read_text(), self.key_module)
+        self.ledger = CommLedger.from_csv(rd.ledger.read_text(), self.key_module)
         self.ledger.rows = self.ledger.rows[:info["ledger_rows"]]
         # keep only metrics of completed rounds (a killed run may have logged part of the next one)
-        mpath = self.run_dir / "metrics.jsonl"
-        if mpath.exists():
-            kept = [ln for ln in mpath.read_text().splitlines()
-                    if ln.strip() and json.loads(ln)["round"] <= info["round"]]
-            atomic_write_text(mpath, "".join(ln + "\n" for ln in kept))
-            self.metrics_lines = [json.loads(ln) for ln in kept]
+        self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] <= info["round"]]
+        rd.rewrite_metrics(self.metrics_lines)
         return self.state.next_round
 
     # -- reporting -------------------------------------------------------------------------------------------------------------
@@ -345,14 +338,18 @@ class Federation:
         }
 
     def save_final(self) -> None:
-        if self.run_dir is None:
+        """The final model (and iso's client models) and the complete ledger (a run stopped by its budget may have
+        moved bytes after its last checkpoint)."""
+        if self.rundir is None:
             return
+        rd = self.rundir
         meta = {"round": str(self.state.next_round - 1), "partition": self.partition.to_json(),
                 "config_hash": self.config_hash, "format": "modfl-checkpoint-1"}
-        save_tensors(self.run_dir / "final.safetensors", self.global_state, meta)
+        save_tensors(rd.final, self.global_state, meta)
+        atomic_write_text(rd.ledger, self.ledger.to_csv())
         if self.strategy.evaluates_clients:
             states = self.transport.client_states() or {}
-            save_tensors(self.run_dir / "final_clients.safetensors",
+            save_tensors(rd.final_clients,
                          {f"{cid}/{k}": v for cid, st in states.items() for k, v in st.items()}, meta)
 
 

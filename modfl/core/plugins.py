@@ -1,4 +1,4 @@
-"""Plugin specs and the entry-point registry (DESIGN §3).
+"""Plugin specs and the entry-point registry (docs/plugins.md, docs/architecture.md "Plugins").
 
 Every strategy, model, task and transport - built-in or third-party - is found through an entry point in one of the
 groups below and resolves to a small spec object, type-checked when loaded. Loading is lazy: listing names reads only
@@ -21,6 +21,7 @@ GROUPS = {
     "models": "modfl.models",
     "tasks": "modfl.tasks",
     "transports": "modfl.transports",
+    "commands": "modfl.commands",
 }
 BUILTIN_DIST = "modfl"
 
@@ -96,7 +97,22 @@ class TransportSpec:
         _derive_params(self)
 
 
-SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec}
+@dataclass(frozen=True)
+class CommandSpec:
+    """A `modfl NAME ...` command contributed by a plugin (the GPD commands `data`, `eval`, ... are such plugins):
+    either a typer app with sub-commands (`modfl data synth`) or one function (`modfl eval CHECKPOINT`)."""
+    name: str
+    description: str
+    typer_app: Any = None
+    command: Callable[..., Any] | None = None
+
+    def __post_init__(self):
+        if (self.typer_app is None) == (self.command is None):
+            raise TypeError(f"CommandSpec {self.name!r}: give exactly one of typer_app or command")
+
+
+SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec,
+              "commands": CommandSpec}
 
 
 @dataclass
@@ -191,3 +207,20 @@ def inspect_all() -> list[PluginInfo]:
             rows.append(info)
         rows.extend(shadowed)
     return rows
+
+
+def build_model(model_config: dict):
+    """(spec, model) from a run config's [model] table (name, preset, knobs): the one way a run's model is rebuilt,
+    by training, resume, `modfl eval` and inference alike. Knobs are validated against the spec's parameters."""
+    from modfl.core.params import resolve_params
+    from modfl.errors import ConfigError
+    name = model_config.get("name")
+    if not name:
+        raise ConfigError("the [model] table has no name; give the model plugin (see modfl models)")
+    spec = load("models", str(name))
+    preset = model_config.get("preset") or spec.default_preset
+    if preset not in spec.presets:
+        raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
+    knobs = {k: v for k, v in model_config.items() if k not in ("name", "preset")}
+    knobs = resolve_params(spec.params, knobs, f"model {name}")
+    return spec, spec.factory(preset, **knobs)

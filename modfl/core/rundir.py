@@ -1,4 +1,4 @@
-"""Run directory layout, atomic file writes, TOML writing and safetensors checkpoints (DESIGN §6).
+"""Run directory layout, atomic file writes, TOML writing and safetensors checkpoints (docs/architecture.md, "Determinism and resume").
 
     runs/<date>-<name>/
       config.toml            fully resolved, re-runnable (`modfl train --config runs/.../config.toml`)
@@ -112,16 +112,132 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 
 # -- run directory ---------------------------------------------------------------------------------------------------------
+class RunDir:
+    """The layout of one run directory: every file name lives here, and every writer and reader goes through it."""
+
+    CONFIG = "config.toml"
+    METRICS = "metrics.jsonl"
+    LEDGER = "ledger.csv"
+    DATA = "data.json"
+    SUMMARY = "summary.json"
+    FINAL = "final.safetensors"
+    FINAL_CLIENTS = "final_clients.safetensors"
+    CHECKPOINTS = "checkpoints"
+    LATEST = "latest.json"
+    PLOTS = "plots"
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    @classmethod
+    def create(cls, base: Path, name: str, date: str) -> "RunDir":
+        """A new, empty run directory `<base>/<date>-<name>` (a numbered suffix if it exists)."""
+        safe = re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-") or "run"
+        d = Path(base) / f"{date}-{safe}"
+        if d.exists():
+            i = 2
+            while (Path(base) / f"{date}-{safe}-{i}").exists():
+                i += 1
+            d = Path(base) / f"{date}-{safe}-{i}"
+        (d / cls.CHECKPOINTS).mkdir(parents=True)
+        return cls(d)
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    # -- paths
+    @property
+    def config(self) -> Path:
+        return self.path / self.CONFIG
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / self.METRICS
+
+    @property
+    def ledger(self) -> Path:
+        return self.path / self.LEDGER
+
+    @property
+    def data(self) -> Path:
+        return self.path / self.DATA
+
+    @property
+    def summary(self) -> Path:
+        return self.path / self.SUMMARY
+
+    @property
+    def final(self) -> Path:
+        return self.path / self.FINAL
+
+    @property
+    def final_clients(self) -> Path:
+        return self.path / self.FINAL_CLIENTS
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / self.CHECKPOINTS
+
+    @property
+    def latest(self) -> Path:
+        return self.checkpoints / self.LATEST
+
+    @property
+    def plots(self) -> Path:
+        return self.path / self.PLOTS
+
+    def round_files(self, r: int) -> tuple[Path, Path]:
+        """(global model, clients' states) of the checkpoint after round r."""
+        return (self.checkpoints / f"round_{r:04d}.safetensors",
+                self.checkpoints / f"round_{r:04d}.clients.safetensors")
+
+    def round_checkpoints(self) -> list[Path]:
+        """Global-model checkpoints present, oldest first."""
+        pat = re.compile(r"^round_(\d+)\.safetensors$")
+        found = [(int(m.group(1)), p) for p in self.checkpoints.glob("round_*.safetensors") if (m := pat.match(p.name))]
+        return [p for _, p in sorted(found)]
+
+    # -- files
+    def write_config(self, config: Mapping[str, Any]) -> None:
+        atomic_write_text(self.config, dump_toml(config))
+
+    def read_config(self) -> dict:
+        return load_toml(self.config)
+
+    def write_json(self, path: Path, obj: Any) -> None:
+        atomic_write_text(path, json.dumps(obj, indent=1))
+
+    def append_metrics(self, line: Mapping[str, Any]) -> None:
+        # one write of a whole line; a kill mid-write leaves at most a partial last line, which read_metrics drops
+        with open(self.metrics, "a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def read_metrics(self) -> list[dict]:
+        """The complete lines of metrics.jsonl (a partial last line, from a kill mid-write, is dropped)."""
+        if not self.metrics.exists():
+            return []
+        out = []
+        lines = self.metrics.read_text(encoding="utf-8").split("\n")
+        for i, ln in enumerate(lines):
+            if not ln.strip():
+                continue
+            try:
+                out.append(json.loads(ln))
+            except json.JSONDecodeError:
+                if i == len(lines) - 1:       # the unterminated last line of an interrupted append
+                    break
+                raise UserError(f"{self.metrics}: line {i + 1} is not JSON; the file is damaged") from None
+        return out
+
+    def rewrite_metrics(self, lines: list[dict]) -> None:
+        atomic_write_text(self.metrics, "".join(json.dumps(ln) + "\n" for ln in lines))
+
+
 def new_run_dir(base: Path, name: str, date: str) -> Path:
-    safe = re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-") or "run"
-    d = Path(base) / f"{date}-{safe}"
-    if d.exists():
-        i = 2
-        while (Path(base) / f"{date}-{safe}-{i}").exists():
-            i += 1
-        d = Path(base) / f"{date}-{safe}-{i}"
-    (d / "checkpoints").mkdir(parents=True)
-    return d
+    return RunDir.create(base, name, date).path
 
 
 # -- safetensors -----------------------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The Strategy / Phase contract (DESIGN §3).
+"""The Strategy / Phase contract (docs/architecture.md, "A round").
 
 A Strategy is pure server-side logic: given what happened, it says what the next phase is. It does no I/O, no training
 and no transport, so the same object drives the in-memory loop, the file drop and Flower, and can be unit-tested with

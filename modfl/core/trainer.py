@@ -70,6 +70,10 @@ def local_update(model: nn.Module, partition: ModulePartition, samples: Sequence
                  train_keys: Sequence[str] | None = None) -> TrainStats:
     """Train `model` in place on `samples` for `epochs` epochs, updating only `train_modules` (or `train_keys`)."""
     gen = seed_everything(seed)
+    # the model is a scratch module shared by every client: a gradient left from another client's phase must not
+    # survive on a parameter that is frozen in this one
+    for p in model.parameters():
+        p.grad = None
     trainable = trainable_keys(model, partition, train_modules, train_keys)
     params = freeze_except(model, trainable)
     t0 = time.perf_counter()

@@ -1,9 +1,10 @@
 """The Transport contract and the client-side runner.
 
 A transport moves tensors and metadata between the server loop and the clients; it never decides anything. The server
-calls `run_phase(work)` and iterates the replies, which a transport must yield in ascending client-id order (that is what
-lets the server stream them into the accumulator and stay bitwise independent of arrival order). After aggregation the
-server calls `broadcast(...)`.
+calls `run_phase(work)` and iterates the replies in whatever order they arrive; the loop itself puts them into client-id
+order before they reach the accumulator (a reply that arrives early is held), which is what keeps aggregation bitwise
+independent of arrival order. A transport that answers in id order (the memory one) lets the loop stream with nothing
+held. After aggregation the server calls `broadcast(...)`.
 
 `ClientRunner` is the transport-independent client: it holds the client's local model state, applies what the server
 sent, trains the phase's modules and returns its update. The in-memory transport calls it directly; the file drop and
@@ -52,7 +53,7 @@ class Reply:
 class Transport(ABC):
     @abstractmethod
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
-        """Deliver `work`, yield the replies in ascending client-id order."""
+        """Deliver `work`, yield one reply per participant as it arrives (in id order streams best)."""
 
     @abstractmethod
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:

@@ -11,6 +11,8 @@ from typing import Optional
 
 import typer
 
+from modfl.core.plugins import CommandSpec
+
 from modfl.errors import DataError
 
 app = typer.Typer(help="GraspNet-1B data: check a root, generate the synthetic benchmark.", no_args_is_help=True)
@@ -77,3 +79,6 @@ def labels(
 
     n = build_training_labels(root, camera=camera, overwrite=overwrite)
     typer.echo(f"{root}: wrote {n} label file(s)")
+
+
+PLUGIN = CommandSpec(name="data", description="GraspNet-format data: check a root, synthesise one", typer_app=app)

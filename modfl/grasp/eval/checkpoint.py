@@ -94,12 +94,11 @@ def load_model(cfg: dict, weights: Path, device: str = "cpu"):
     from modfl.core.rundir import load_tensors
 
     mcfg = cfg["model"]
-    spec = plugins.load("models", mcfg["name"])
-    if spec.task != "gpd":
-        raise UserError(f"model {spec.name!r} serves task {spec.task!r}; modfl eval scores GraspNet AP of GPD models")
+    if plugins.load("models", mcfg["name"]).task != "gpd":
+        raise UserError(f"model {mcfg['name']!r} does not serve the gpd task; modfl eval scores GraspNet AP of GPD "
+                        "models")
+    spec, model = plugins.build_model(mcfg)
     preset = mcfg.get("preset", spec.default_preset)
-    knobs = {k: v for k, v in mcfg.items() if k not in ("name", "preset")}
-    model = spec.factory(preset, **knobs)
     state, meta = load_tensors(weights)
     own = model.state_dict()
     missing = sorted(set(own) - set(state))

@@ -13,6 +13,8 @@ from typing import Optional
 
 import typer
 
+from modfl.core.plugins import CommandSpec
+
 from modfl.errors import UserError
 
 app = typer.Typer(help="Score grasps with GraspNet AP (graspnetAPI's procedure).", no_args_is_help=False,
@@ -158,3 +160,6 @@ def command(
 
 
 app.command(name="eval")(command)
+
+
+PLUGIN = CommandSpec(name="eval", description="GraspNet AP evaluation", command=command)
