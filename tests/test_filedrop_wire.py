@@ -260,6 +260,17 @@ def test_non_finite_values_are_rejected(tmp_path, c1_key, bad):
         open_message(p, c1_key.public_key(), _expect())
 
 
+def test_large_finite_values_whose_sum_overflows_are_accepted(tmp_path, c1_key):
+    """The finiteness check's fast path is a sum; an overflowing sum of finite values must fall back, not reject."""
+    t = {"big": torch.full((4,), 3e38), "half": torch.full((3,), 60000.0, dtype=torch.float16),
+         "neg": torch.tensor([-3e38, -3e38, 3e38])}
+    assert not torch.isfinite(t["big"].sum()) and not torch.isfinite(t["half"].sum())
+    p = tmp_path / "u.safetensors"
+    publish(p, pack("update", t, _fields(), c1_key))
+    msg = open_message(p, c1_key.public_key(), _expect())
+    assert all(torch.equal(msg.tensors[n], t[n]) for n in t)
+
+
 def test_expected_names_shapes_and_dtypes(tmp_path, c1_key):
     t = _tensors()
     p = tmp_path / "u.safetensors"
