@@ -112,6 +112,21 @@ def test_payload_digest_depends_on_content_not_layout():
     assert tensors_digest({"x": torch.zeros(2)}) != tensors_digest({"y": torch.zeros(2)})
 
 
+def test_payload_digest_matches_the_documented_encoding():
+    """docs/filedrop.md: sha256(domain || per tensor in name order: len(d) || d || len(data) || data), d = JSON
+    [name, dtype, shape]; recomputed here independently with json and hashlib."""
+    import hashlib
+    names = {torch.float32: "F32", torch.float64: "F64", torch.bfloat16: "BF16", torch.float16: "F16",
+             torch.int64: "I64", torch.bool: "BOOL", torch.uint8: "U8"}
+    t = dict(_tensors(), **{"caf\u00e9 \"odd\" name": torch.ones(2)})
+    h = hashlib.sha256(b"modfl-drop-payload-v1\n")
+    for n in sorted(t):
+        d = json.dumps([n, names[t[n].dtype], list(t[n].shape)], separators=(",", ":"), ensure_ascii=True).encode()
+        data = t[n].contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        h.update(len(d).to_bytes(8, "little") + d + len(data).to_bytes(8, "little") + data)
+    assert tensors_digest(t) == h.hexdigest()
+
+
 def test_every_single_byte_flip_is_rejected_or_incomplete(tmp_path, c1_key):
     data = pack("update", _tensors(), _fields(), c1_key)
     n = int.from_bytes(data[:8], "little")

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import torch
+from json.encoder import encode_basestring_ascii as _enc_str
 
 from modfl.errors import UserError
 from modfl.transports.filedrop import keys as _keys
@@ -131,7 +132,8 @@ def _digest_entries(entries) -> str:
     """entries: iterable of (name, dtype_name, shape, bytes-like) in any order."""
     h = hashlib.sha256(_PAYLOAD_DOMAIN)
     for name, dt, shape, data in sorted(entries, key=lambda e: e[0]):
-        desc = _cjson([name, dt, list(shape)]).encode("ascii")
+        # == _cjson([name, dt, list(shape)]), spelled out: json.dumps per tensor costs more than hashing small ones
+        desc = f'[{_enc_str(name)},"{dt}",[{",".join(map(str, shape))}]]'.encode("ascii")
         h.update(len(desc).to_bytes(8, "little"))
         h.update(desc)
         h.update(len(data).to_bytes(8, "little"))
@@ -156,9 +158,10 @@ def tensors_digest(tensors: Mapping[str, torch.Tensor]) -> str:
 
 
 def _layout(entries: Mapping[str, tuple[str, tuple[int, ...]]]) -> tuple[list[str], dict[str, tuple[int, int]]]:
-    """Data order and offsets: larger elements first, then by name, so every tensor starts aligned to its element size
-    (the header is padded to 8 bytes) and can be viewed in place."""
-    order = sorted(entries, key=lambda n: (-_ITEMSIZE[entries[n][0]], n))
+    """Data order and offsets: larger elements first, then by dtype, then by name. Every tensor starts aligned to its
+    element size (the header is padded to 8 bytes) and can be viewed in place, and each dtype's tensors form one run of
+    bytes that the finiteness check reduces in one call."""
+    order = sorted(entries, key=lambda n: (-_ITEMSIZE[entries[n][0]], entries[n][0], n))
     offsets, pos = {}, 0
     for n in order:
         dt, shape = entries[n]
@@ -416,6 +419,17 @@ def _check_expect(meta: Mapping[str, str], expect: Mapping[str, Any]) -> None:
                            + (" (stale or replayed)" if k in ("round", "phase", "base") else ""))
 
 
+def _dtype_runs(entries, offsets) -> dict[str, tuple[int, int]]:
+    """(start, end) of each floating dtype's bytes; contiguous runs in canonical files (checked: the header is canonical)."""
+    runs: dict[str, tuple[int, int]] = {}
+    for n, (dt, _) in entries.items():
+        b, e = offsets[n]
+        if dt in _FLOATING and e > b:
+            lo, hi = runs.get(dt, (b, e))
+            runs[dt] = (min(lo, b), max(hi, e))
+    return runs
+
+
 def _all_finite(t: torch.Tensor) -> bool:
     # A NaN or Inf anywhere makes the sum NaN or Inf whatever the order of additions, so a finite sum proves every value
     # finite in one reduction without a temporary; only a non-finite sum (a bad value, or an overflow of large finite
@@ -475,10 +489,12 @@ def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping
                 count = (e - b) // _ITEMSIZE[dt]
                 t = (torch.frombuffer(buf, dtype=DTYPES[dt], count=count, offset=b) if count
                      else torch.empty(0, dtype=DTYPES[dt]))
-                t = t.reshape(shape)
-                if dt in _FLOATING and count and not _all_finite(t):
-                    raise Rejected(f"tensor {n!r} has non-finite values (NaN or Inf)")
-                tensors[n] = t
+                tensors[n] = t.reshape(shape)
+            for dt, (b, e) in _dtype_runs(entries, offsets).items():
+                run = torch.frombuffer(buf, dtype=DTYPES[dt], count=(e - b) // _ITEMSIZE[dt], offset=b)
+                if not _all_finite(run):
+                    bad = next(n for n in sorted(entries) if entries[n][0] == dt and not _all_finite(tensors[n]))
+                    raise Rejected(f"tensor {bad!r} has non-finite values (NaN or Inf)")
         except Rejected as e:
             raise Rejected(e.reason if e.reason.startswith(path.name) else f"{path.name}: {e.reason}") from None
     finally:
