@@ -344,6 +344,11 @@ def test_temporary_names_symlinks_and_vanished_files(tmp_path, c1_key):
     with pytest.raises(Rejected, match="symbolic link"):
         open_message(final, c1_key.public_key(), _expect())
     assert list(scan(tmp_path)) == []
+    fifo = tmp_path / "r0003-p2.update.safetensors"
+    os.mkfifo(fifo)                                              # must not block the reader
+    with pytest.raises(Rejected, match="not a regular file"):
+        open_message(fifo, c1_key.public_key(), _expect())
+    assert list(scan(tmp_path)) == []
     with pytest.raises(ValueError, match="temporary"):
         publish(tmp_path / ".hidden.safetensors", data)
 
@@ -630,3 +635,9 @@ def test_quarantine_moves_with_reason_never_overwrites_and_is_idempotent(tmp_pat
     assert entries["gone"].present is False
     assert len(entries) == 4
     assert list_quarantine(tmp_path / "no-drop") == []
+    secret = tmp_path / "outside-secret.txt"
+    secret.write_text("keep")
+    link = lay.outbox("c1") / "r0004-p0.update.safetensors"
+    link.symlink_to(secret)
+    q3 = quarantine(lay, link, "symbolic link")
+    assert q3.is_symlink() and not os.path.lexists(link) and secret.read_text() == "keep"

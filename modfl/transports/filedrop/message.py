@@ -335,7 +335,8 @@ def _open_checked(path: Path, limits: Limits):
     if is_temp_name(path.name):
         raise Incomplete(f"{path.name}: temporary name, not published yet")
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        # O_NONBLOCK: a FIFO planted under a message name must not hang the server in open(); O_NOFOLLOW: no links
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
     except FileNotFoundError:
         raise Incomplete(f"{path.name}: not there (yet)") from None
     except OSError as e:

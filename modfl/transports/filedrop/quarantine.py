@@ -44,7 +44,8 @@ def _flat(layout: DropLayout, path: Path) -> str:
 
 def _move_no_replace(src: Path, dst: Path) -> None:
     try:
-        os.link(src, dst)            # fails with EEXIST rather than replacing
+        # fails with EEXIST rather than replacing; a symbolic link is moved as the link, never as what it points to
+        os.link(src, dst, follow_symlinks=False)
     except (FileExistsError, FileNotFoundError):
         raise
     except OSError:
