@@ -13,6 +13,7 @@ re-run. Layout:
 from __future__ import annotations
 
 import datetime as _dt
+from dataclasses import dataclass
 import inspect
 import json
 import shutil
@@ -25,7 +26,7 @@ from modfl.core import plugins
 from modfl.core.federation import Federation, Hooks
 from modfl.core.params import Param, resolve_params
 from modfl.core.rundir import RunDir, config_hash, load_toml
-from modfl.core.transport import ClientRunner
+from modfl.core.transport import ClientNode
 from modfl.errors import ConfigError, UserError
 
 DEFAULT_MODEL = "economicgrasp"
@@ -60,7 +61,7 @@ def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
 def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_file: Path | None,
                    data: Mapping[str, Any] | None = None) -> dict:
     """Merge defaults, the config file (or `data`, a dict in its layout) and flags into a validated, resolved config."""
-    base: dict[str, dict] = {"run": {}, "model": {}, "strategy": {}, "task": {}}
+    base: dict[str, dict] = {"run": {}, "model": {}, "strategy": {}, "task": {}, "transport": {}}
     if config_file is not None:
         data = load_toml(config_file)
     if data is not None:
@@ -68,7 +69,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         unknown = [k for k in data if k not in base]
         if unknown:
             raise ConfigError(f"{config_file}: unknown section(s) {', '.join(unknown)}; "
-                              "allowed: [run], [model], [strategy], [task]")
+                              "allowed: [run], [model], [strategy], [task], [transport]")
         for sec, vals in data.items():
             if not isinstance(vals, dict):
                 raise ConfigError(f"{config_file}: {sec} must be a table ([{sec}])")
@@ -92,9 +93,9 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         if flags.get(k) is not None:
             run_given[k] = flags[k]
     run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
-    plugins.load("transports", run["transport"])          # unknown or broken: one line listing the known ones
+    trspec = plugins.load("transports", run["transport"])  # unknown or broken: one line listing the known ones
 
-    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params}
+    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
     given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
     for name, value in extra.items():
         for sec, params in sections.items():
@@ -112,6 +113,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "strategy": {"name": sspec.name, **resolve_params(sspec.params, given["strategy"],
                                                           f"strategy {sspec.name}")},
         "task": {"name": tspec.name, **resolve_params(tspec.params, given["task"], f"task {tspec.name}")},
+        "transport": resolve_params(trspec.params, given["transport"], f"transport {trspec.name}"),
     }
     return resolved
 
@@ -123,7 +125,9 @@ def _knobs(section: Mapping[str, Any]) -> dict[str, Any]:
 class Assembled:
     """Everything a run needs, built from a resolved config."""
 
-    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None):
+    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, remote=None):
+        """`remote`: (transport factory(template) -> Transport, {client: enrolled samples}) for clients that run
+        elsewhere (a file drop): then no client is built here and no client data is read."""
         self.config = config
         run = config["run"]
         mspec = plugins.load("models", config["model"]["name"])
@@ -149,16 +153,43 @@ class Assembled:
         self.partition.validate(self.model.state_dict().keys())
         global_state = {k: v.detach().to("cpu").clone() for k, v in self.model.state_dict().items()}
         self.strategy = sspec.factory(**_knobs(config["strategy"]))
-        runners = [ClientRunner(c, self.task.client_dataset(c), self.task.collate, self.task.batch_size, self.model,
-                                self.partition, global_state, seed, lr=run["lr"], device=device)
-                   for c in range(self.task.num_clients)]
-        self.transport = tspec_t.factory(runners)
+        client_samples = None
+        if remote is not None:
+            make_transport, client_samples = remote
+            self.transport = make_transport(global_state)
+        else:
+            self.transport = self._local_transport(config, run_dir, tspec_t, global_state, seed, device)
         self.federation = Federation(
             model=self.model, task=self.task, strategy=self.strategy, transport=self.transport,
             partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=seed,
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
-            hooks=hooks, config_hash=config_hash(_identity(config)))
+            hooks=hooks, config_hash=config_hash(_identity(config)), client_samples=client_samples)
+
+    def _local_transport(self, config, run_dir, tspec_t, global_state, seed, device):
+        """In-process client nodes (the memory engine), or a transport that starts its own client processes."""
+        run = config["run"]
+        knobs = dict(config.get("transport", {}))
+        runners = [ClientNode(c, self.task.client_dataset(c), self.task.collate, self.task.batch_size, self.model,
+                                self.partition, global_state, seed, lr=run["lr"], device=device)
+                   for c in range(self.task.num_clients)]
+        if _accepts(tspec_t.factory, "context"):
+            ctx = TransportContext(config=config, run_dir=Path(run_dir) if run_dir is not None else None,
+                                   global_state=global_state,
+                                   client_samples={c: len(r.samples) for c, r in enumerate(runners)})
+            return tspec_t.factory(runners, context=ctx, **knobs)
+        return tspec_t.factory(runners, **knobs)
+
+
+@dataclass(frozen=True)
+class TransportContext:
+    """What a transport that runs its clients itself (a file drop with local client processes) needs to start them:
+    the resolved config (the clients build their node from it), the run directory, the initial model's tensors
+    (shapes and dtypes of updates) and the clients' sample counts (enrolment)."""
+    config: dict
+    run_dir: Path | None
+    global_state: Mapping[str, torch.Tensor]
+    client_samples: Mapping[int, int]
 
 
 def model_hints(mspec, model) -> dict:
@@ -178,6 +209,7 @@ def _accepts(fn, name: str) -> bool:
 def _identity(config: dict) -> dict:
     """The part of the config that defines the run's trajectory (resume checks it)."""
     run = {k: v for k, v in config["run"].items() if k not in RESUME_MUTABLE | {"out", "name"}}
+    # the transport (and its [transport] options) cannot change the trajectory, so they are not part of it
     return {"run": run, "model": config["model"], "strategy": config["strategy"], "task": config["task"]}
 
 

@@ -52,7 +52,8 @@ class Federation:
     def __init__(self, *, model: nn.Module, task: Task, strategy: Strategy, transport: Transport,
                  partition: ModulePartition, global_state: dict[str, torch.Tensor], rounds: int, seed: int,
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
-                 hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None):
+                 hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
+                 client_samples: dict[int, int] | None = None):
         self.model = model
         self.task = task
         self.strategy = strategy
@@ -69,8 +70,10 @@ class Federation:
         self.config_hash = config_hash
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
         self.client_ids = tuple(range(task.num_clients))
-        self.ctx = build_context(partition, global_state, task.num_clients,
-                                 {c: len(task.client_dataset(c)) for c in self.client_ids}, rounds, local_epochs, seed)
+        # weights come from enrolment (what the clients declared), never from reading their data on the server
+        if client_samples is None:
+            client_samples = {c: len(task.client_dataset(c)) for c in self.client_ids}
+        self.ctx = build_context(partition, global_state, task.num_clients, client_samples, rounds, local_epochs, seed)
         self.key_module = dict(self.ctx.key_module)
         strategy.setup(self.ctx)
         self.ledger = CommLedger(self.key_module)
@@ -175,6 +178,11 @@ class Federation:
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []
         for reply in self._in_order(self.transport.run_phase(work), clients):
+            enrolled = self.ctx.client_samples[reply.client_id]
+            if not 0 < reply.num_samples <= enrolled:
+                # a client's weight is capped by what it enrolled with, so it cannot outvote the others
+                raise UserError(f"round {r} phase {phase.name}: client {reply.client_id} claims {reply.num_samples} "
+                                f"samples but enrolled with {enrolled}; its update is refused")
             seen.append(reply.client_id)
             if acc is not None:
                 upd = reply.update
@@ -183,14 +191,19 @@ class Federation:
                     upd = {k: (v - self.global_state[k]) if k in self.global_state and
                            v.shape == self.global_state[k].shape else v for k, v in upd.items()}
                 acc.add(reply.client_id, reply.num_samples, upd)
-                bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id, reply.update)
+                # in the plan's key order, so the ledger does not depend on how a transport orders a reply's tensors
+                bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id,
+                                               {k: reply.update[k] for k in up_keys if k in reply.update})
             self.state.compute_s[reply.client_id] = self.state.compute_s.get(reply.client_id, 0.0) + reply.seconds
             client_metrics[reply.client_id] = dict(reply.metrics, seconds=reply.seconds, samples=reply.num_samples)
             if self.hooks.client_done:
                 self.hooks.client_done(reply.client_id)
         if sorted(seen) != list(clients):
             missing = sorted(set(clients) - set(seen))
-            raise RuntimeError(f"phase {phase.name} of round {r}: no reply from clients {missing}")
+            if not missing or set(missing) - set(self.transport.absent()):
+                raise RuntimeError(f"phase {phase.name} of round {r}: no reply from clients {missing}")
+            # closed at a deadline with a quorum: the phase's participants are those who answered
+            clients = tuple(sorted(seen))
         if acc is not None:
             agg = acc.finalize()
             if phase.apply:
@@ -201,9 +214,9 @@ class Federation:
             similarity, update, sqw, sqm = {}, {}, {}, {}
             total = sum(client_metrics[c]["samples"] for c in clients) or 1
             weights = {c: client_metrics[c]["samples"] / total for c in clients}
+        bc = {k: self.global_state[k] for k in bc_keys}
+        self.transport.broadcast(clients, bc)
         if bc_keys:
-            bc = {k: self.global_state[k] for k in bc_keys}
-            self.transport.broadcast(clients, bc)
             for c in clients:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, bc)
         return PhaseResult(round=r, phase=phase, participants=clients, weights=weights, similarity=similarity,

@@ -6,9 +6,9 @@ order before they reach the accumulator (a reply that arrives early is held), wh
 independent of arrival order. A transport that answers in id order (the memory one) lets the loop stream with nothing
 held. After aggregation the server calls `broadcast(...)`.
 
-`ClientRunner` is the transport-independent client: it holds the client's local model state, applies what the server
-sent, trains the phase's modules and returns its update. The in-memory transport calls it directly; the file drop and
-Flower wrap it.
+`ClientNode` is the client program, whatever the transport: it holds the client's own data, its local model state (on
+disk when it has a state directory) and applies what the server sent, trains the phase's modules and returns its
+update. The in-memory transport calls nodes in-process; the file drop runs one per robot (`modfl drop client`).
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class Transport(ABC):
 
     @abstractmethod
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
-        """Send tensors of the updated global model to clients (they overwrite their local copies)."""
+        """Send tensors of the updated global model to clients (they overwrite their local copies). Called after every
+        phase, with no tensors when the phase broadcasts nothing, so a transport can mark that the phase closed."""
 
     def client_states(self) -> dict[int, dict[str, torch.Tensor]] | None:
         """Clients' local states, when the transport can see them (in-process); used for checkpoints and iso eval."""
@@ -66,9 +67,15 @@ class Transport(ABC):
     def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
         pass
 
+    def absent(self) -> tuple[int, ...]:
+        """Participants of the last `run_phase` that the transport gave up on (a file-drop deadline reached with a
+        quorum): the loop then aggregates over those who answered, weights renormalised. Empty: everyone must answer."""
+        return ()
 
-class ClientRunner:
-    """One client: local state + data + ClientUpdate."""
+
+class ClientNode:
+    """One client: its own data, its local model state and ClientUpdate. The server never holds one of these
+    outside the in-memory engine; over a file drop each robot builds its own (modfl/transports/filedrop/client.py)."""
 
     def __init__(self, client_id: int, samples: Sequence[Any], collate: Callable, batch_size: int,
                  model: nn.Module, partition: ModulePartition, initial_state: Mapping[str, torch.Tensor],
@@ -110,3 +117,7 @@ class ClientRunner:
         m["loss"] = stats.mean_loss
         m["steps"] = stats.steps
         return Reply(self.client_id, self.num_samples, upd, stats.seconds, m)
+
+
+#: the earlier name (plugins and tests written against 0.1 use it)
+ClientRunner = ClientNode

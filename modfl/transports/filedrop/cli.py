@@ -1,0 +1,214 @@
+"""`modfl drop ...`: a file-drop federation between machines that meet only through a synced folder.
+
+    modfl drop init HOME [train options]        server: identity, configuration, the drop (HOME/drop or --drop)
+    modfl drop enroll HOME CLIENT --samples N   server: a client's key pair; writes the bundle to hand to the robot
+    modfl drop serve HOME [--once]              server: publish work, collect updates, aggregate (HOME/run)
+    modfl drop client BUNDLE --drop DIR --data ROOT   robot: one idempotent step (--watch to keep going)
+    modfl drop status HOME                      who submitted, who is late, what was quarantined
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from modfl.core.plugins import CommandSpec
+from modfl.errors import ConfigError, UserError
+
+app = typer.Typer(help="File-drop federation between offline robots.", no_args_is_help=True)
+out = Console()
+err = Console(stderr=True)
+HOME_FILE = "drop-server.json"
+
+
+def _home(home: Path) -> dict:
+    path = Path(home) / HOME_FILE
+    if not path.is_file():
+        raise UserError(f"{home}: not a file-drop server home (no {HOME_FILE}); create one with modfl drop init")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: unreadable ({e}); restore it from a backup") from None
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def init(ctx: typer.Context,
+         home: Path = typer.Argument(..., help="server home directory (created)"),
+         drop: Optional[Path] = typer.Option(None, help="the drop folder (default HOME/drop)"),
+         config: Optional[Path] = typer.Option(None, "--config", help="TOML config (a run's config.toml works)"),
+         strategy: Optional[str] = typer.Option(None), model: Optional[str] = typer.Option(None),
+         preset: Optional[str] = typer.Option(None), clients: Optional[int] = typer.Option(None),
+         rounds: Optional[int] = typer.Option(None), seed: Optional[int] = typer.Option(None),
+         local_epochs: Optional[int] = typer.Option(None, "--local-epochs"),
+         eval_every: Optional[int] = typer.Option(None, "--eval-every")) -> None:
+    """Create a federation: the server's key, the resolved configuration (same options as modfl train), the drop."""
+    from modfl.cli import _parse_extra
+    from modfl.core.rundir import dump_toml
+    from modfl.session import resolve_config
+    from modfl.transports.filedrop.enrolment import init_server_state
+    from modfl.transports.filedrop.layout import DropLayout
+    home = Path(home)
+    if (home / HOME_FILE).exists():
+        raise UserError(f"{home}: already a file-drop server home; use it, or choose a new directory")
+    flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
+             "seed": seed, "local_epochs": local_epochs, "eval_every": eval_every}
+    cfg = resolve_config(flags, _parse_extra(list(ctx.args)), config)
+    if cfg["strategy"]["name"] == "iso":
+        raise ConfigError("iso evaluates every client's own model, which never leaves its robot; a file drop cannot "
+                          "run it (use modfl train --strategy iso)")
+    drop_dir = Path(drop) if drop else home / "drop"
+    home.mkdir(parents=True, exist_ok=True)
+    st = init_server_state(home / "state", drop=drop_dir)
+    DropLayout(drop_dir).create()
+    (home / "config.toml").write_text(dump_toml(cfg))
+    (home / HOME_FILE).write_text(json.dumps({"drop": str(drop_dir.resolve()), "federation": st.federation}))
+    out.print(f"federation {st.federation}: server home {home}, drop {drop_dir}; enrol {cfg['run']['clients']} "
+              f"client(s) with: modfl drop enroll {home} NAME --samples N")
+
+
+@app.command()
+def enroll(home: Path = typer.Argument(..., help="server home"),
+           client: str = typer.Argument(..., help="client name (a-z, 0-9, _ and -)"),
+           samples: int = typer.Option(..., help="the client's sample count: its weight, and the most it may claim"),
+           bundle: Optional[Path] = typer.Option(None, help="where to write the bundle (default HOME/bundles/CLIENT)"),
+           replace: bool = typer.Option(False, help="re-key a client already enrolled (its old bundle stops working)")
+           ) -> None:
+    """Enrol a client: its key pair and sample count; the bundle goes to the robot out of band, never via the drop."""
+    from modfl.transports.filedrop.enrolment import enroll as do_enroll
+    from modfl.transports.filedrop.layout import DropLayout
+    info = _home(home)
+    dest = Path(bundle) if bundle else Path(home) / "bundles" / client
+    b = do_enroll(Path(home) / "state", client, samples, dest, drop=Path(info["drop"]), replace=replace)
+    DropLayout(Path(info["drop"])).create([b.client])
+    out.print(f"enrolled {b.client} ({b.samples} samples); hand {dest} to the robot and run there: "
+              f"modfl drop client {dest} --drop DROP --data ROOT")
+
+
+def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, poll: float):
+    from modfl.core.rundir import RunDir, load_toml
+    from modfl.session import Assembled, resolve_config
+    from modfl.transports.filedrop.enrolment import load_server_state
+    from modfl.transports.filedrop.layout import DropLayout
+    from modfl.transports.filedrop.server import FileDropTransport, publish_config
+    info = _home(home)
+    st = load_server_state(Path(home) / "state")
+    cfg = resolve_config({}, {}, Path(home) / "config.toml")
+    names = sorted(st.clients)
+    if len(names) != cfg["run"]["clients"]:
+        raise UserError(f"{len(names)} client(s) enrolled, the federation expects {cfg['run']['clients']}; enrol the "
+                        "rest with modfl drop enroll")
+    layout = DropLayout(Path(info["drop"]))
+    publish_config(layout, st, cfg, names)
+    rd = RunDir(Path(home) / "run")
+    fresh = not rd.config.exists()
+    if fresh:
+        rd.checkpoints.mkdir(parents=True, exist_ok=True)
+        rd.write_config(cfg)
+    elif load_toml(rd.config) != load_toml(Path(home) / "config.toml"):
+        raise UserError(f"{rd.config} differs from {home}/config.toml; restore it (the run must keep its config)")
+    samples = {i: st.clients[n].samples for i, n in enumerate(names)}
+
+    def make(template):
+        return FileDropTransport(layout, st, names, template, deadline_s=deadline, quorum=quorum, poll_s=poll,
+                                 once=once, log=lambda m: err.print(escape(m)))
+
+    asm = Assembled(cfg, rd, remote=(make, samples))
+    if fresh:
+        desc = asm.task.describe()
+        if desc:
+            rd.write_json(rd.data, desc)
+    asm.federation.resume()
+    return asm, rd
+
+
+@app.command()
+def serve(home: Path = typer.Argument(..., help="server home"),
+          once: bool = typer.Option(False, help="one idempotent step: do what can be done now, then exit"),
+          deadline: Optional[float] = typer.Option(None, help="close a phase after this many seconds if a quorum "
+                                                   "answered"),
+          quorum: Optional[int] = typer.Option(None, help="updates needed to close at the deadline (default 1)"),
+          poll: float = typer.Option(5.0, help="seconds between looks at the drop")) -> None:
+    """Run the federation's server over the drop; writes the same run directory as modfl train (HOME/run)."""
+    from modfl.session import finish_run
+    from modfl.transports.filedrop.server import DropPending
+    if quorum is not None and quorum < 1:
+        raise ConfigError("--quorum must be >= 1")
+    asm, rd = _server(home, once, deadline, quorum, poll)
+    try:
+        asm.federation.run()
+    except DropPending as p:
+        out.print(f"waiting: {escape(str(p))}")
+        return
+    summary = finish_run(asm, rd.path)
+    fe = summary.get("final_eval") or {}
+    out.print(f"federation finished: {summary['rounds_completed']} rounds, {summary['gb_total']:.4f} GB; "
+              f"run directory {rd.path}" + (f"; overall AP {fe['overall/AP']:.2f}" if "overall/AP" in fe else ""))
+
+
+@app.command()
+def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop enroll"),
+           drop: Path = typer.Option(..., help="the drop folder as synced to this machine"),
+           data: Optional[str] = typer.Option(None, help="this robot's own data (a GraspNet-format root)"),
+           shard: Optional[str] = typer.Option(None, help="I/N: the I-th of N partitions of the federation's task "
+                                               "data (simulation on one machine)"),
+           state: Optional[Path] = typer.Option(None, help="local state directory (default BUNDLE/state)"),
+           device: str = typer.Option("cpu"),
+           watch: bool = typer.Option(False, help="keep going: look for new work every --poll seconds"),
+           poll: float = typer.Option(10.0),
+           quiet: bool = typer.Option(False, help="print nothing but errors")) -> None:
+    """One idempotent client step: pick up work, train, publish the signed update, apply broadcasts, exit."""
+    from modfl.transports.filedrop.client import ClientData, client_step, parse_shard, watch as watch_loop
+    if (data is None) == (shard is None):
+        raise ConfigError("give exactly one of --data ROOT (this robot's data) or --shard I/N")
+    cd = ClientData(root=data, shard=parse_shard(shard) if shard else None)
+    state_dir = Path(state) if state else Path(bundle) / "state"
+    log = (lambda m: None) if quiet else (lambda m: out.print(escape(m)))
+    if watch:
+        watch_loop(bundle, drop, state_dir, cd, device, poll, log)
+        return
+    report = client_step(bundle, drop, state_dir, cd, device, log)
+    if not quiet:
+        out.print(f"{report['client']}: trained {len(report['trained'])} phase(s), applied "
+                  f"{len(report['applied'])} broadcast(s)" +
+                  (f"; waiting for {report['waiting']}" if report["waiting"] else ""))
+
+
+@app.command()
+def status(home: Path = typer.Argument(..., help="server home")) -> None:
+    """Round and phase in progress, who submitted, who is late, and what was quarantined and why."""
+    from modfl.transports.filedrop.client import _events
+    from modfl.transports.filedrop.enrolment import load_server_state
+    from modfl.transports.filedrop.layout import DropLayout
+    from modfl.transports.filedrop.quarantine import list_quarantine
+    info = _home(home)
+    st = load_server_state(Path(home) / "state")
+    layout = DropLayout(Path(info["drop"]))
+    events = _events(layout)
+    t = Table(title=f"federation {st.federation}")
+    for c in ("round", "phase", "state", *sorted(st.clients)):
+        t.add_column(c)
+    for r, p in events[-6:]:
+        closed = layout.broadcast_path(r, p).exists()
+        cells = []
+        for name in sorted(st.clients):
+            up = layout.update_path(name, r, p).exists()
+            cells.append("submitted" if up else ("absent" if closed else "[yellow]late[/]"))
+        t.add_row(str(r), str(p), "closed" if closed else "open", *cells)
+    out.print(t if events else "no phase published yet (run modfl drop serve)")
+    q = list_quarantine(layout)
+    if q:
+        qt = Table(title="quarantine")
+        for c in ("file", "reason"):
+            qt.add_column(c)
+        for e in q:
+            qt.add_row(escape(str(getattr(e, "name", e))), escape(str(getattr(e, "reason", ""))))
+        out.print(qt)
+
+
+PLUGIN = CommandSpec(name="drop", description="file-drop federation between offline robots", typer_app=app)

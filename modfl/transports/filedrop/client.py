@@ -1,0 +1,203 @@
+"""The client side of a file-drop federation: one idempotent step of a robot (docs/filedrop.md, "Rounds").
+
+A step reads the server's signed configuration, builds the client node (`ClientNode`: the robot's own data, the model
+plugin, its local state), then walks the published phases in order: for a work file that names it, it applies the
+download, trains and publishes its signed update; for a broadcast that names it, it applies the tensors. It never trains
+on anything the server did not sign. The local state (the model's tensors, and which phase events were handled) is one
+safetensors file written atomically after each event, so a kill at any point resumes exactly: an event is either
+handled and recorded, or redone (training is deterministic, so a redone update has the same bytes).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from modfl.core import plugins
+from modfl.core.rundir import load_tensors, save_tensors
+from modfl.core.transport import ClientNode, PhaseWork
+from modfl.errors import UserError
+from modfl.transports.filedrop.enrolment import Bundle, read_bundle
+from modfl.transports.filedrop.layout import DropLayout
+from modfl.transports.filedrop.message import Incomplete, Rejected, digest, open_message, pack, publish
+from modfl.transports.filedrop.names import SERVER
+from modfl.transports.filedrop.server import read_config
+
+STATE_FILE = "client_state.safetensors"
+_PHASE_DIR = re.compile(r"^p(\d+)$")
+_ROUND_DIR = re.compile(r"^r(\d{4,})$")
+
+
+@dataclass(frozen=True)
+class ClientData:
+    """Where a client's samples come from: `root` (the robot's own GraspNet-format data: all its train scenes are
+    its samples) or `shard` (i, n): the i-th of n partitions of the federation's task data (simulation on one
+    machine, as `modfl train --transport filedrop` does)."""
+    root: str | None = None
+    shard: tuple[int, int] | None = None
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)/(\d+)", text.strip())
+    if not m or not 0 <= int(m.group(1)) < int(m.group(2)):
+        raise UserError(f"--shard {text!r}: give I/N with 0 <= I < N (this client's partition of the task data)")
+    return int(m.group(1)), int(m.group(2))
+
+
+def build_node(config: dict, data: ClientData, device: str = "cpu") -> ClientNode:
+    """The client node from the federation's config and the client's own data (what the robot holds)."""
+    from modfl.session import model_hints, _accepts, _knobs
+    run = config["run"]
+    seed = int(run["seed"])
+    torch.manual_seed(seed)                       # the same initial model as the server's (docs/filedrop.md)
+    mspec, model = plugins.build_model(config["model"])
+    model = model.to(device)
+    tspec = plugins.load("tasks", config["task"]["name"])
+    knobs = _knobs(config["task"])
+    hints = model_hints(mspec, model)
+    if hints and _accepts(tspec.factory, "hints"):
+        knobs["hints"] = hints
+    if data.root is not None:
+        if "data_root" not in {p.name for p in tspec.params}:
+            raise UserError(f"task {tspec.name} takes no data root; use --shard I/N")
+        knobs["data_root"] = data.root
+        n, index = 1, 0
+    elif data.shard is not None:
+        index, n = data.shard
+    else:
+        raise UserError("say where this client's data is: --data ROOT (its own) or --shard I/N (a partition)")
+    task = tspec.factory(num_clients=n, seed=seed, **knobs)
+    partition = model.partition()
+    state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
+    return ClientNode(index, task.client_dataset(index), task.collate, task.batch_size, model, partition, state, seed,
+                      lr=run["lr"], device=device)
+
+
+def _events(layout: DropLayout):
+    """(round, phase) of every published phase folder, in order."""
+    if not layout.rounds_dir.is_dir():
+        return []
+    out = []
+    for rd in layout.rounds_dir.iterdir():
+        m = _ROUND_DIR.match(rd.name)
+        if not m or not rd.is_dir():
+            continue
+        for pd in rd.iterdir():
+            mp = _PHASE_DIR.match(pd.name)
+            if mp and pd.is_dir():
+                out.append((int(m.group(1)), int(mp.group(1))))
+    return sorted(out)
+
+
+def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData, device: str = "cpu",
+                log=print) -> dict[str, Any]:
+    """Handle every published event not handled yet; returns what was done (and what it waits for)."""
+    bundle: Bundle = read_bundle(bundle_dir)
+    layout = DropLayout(drop)
+    config, names = read_config(layout, bundle.federation, bundle.server_key)
+    if bundle.client not in names:
+        raise UserError(f"client {bundle.client!r} is not in federation {bundle.federation}'s client list")
+    state_dir = Path(state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    spath = state_dir / STATE_FILE
+    node = build_node(config, data, device)
+    done: list[str] = []
+    if spath.exists():
+        saved, meta = load_tensors(spath)
+        if meta.get("federation") != bundle.federation or meta.get("client") != bundle.client:
+            raise UserError(f"{spath}: the state of another federation or client; use a state directory per client "
+                            "and federation")
+        node.receive(saved)
+        done = json.loads(meta.get("done", "[]"))
+    if node.num_samples > bundle.samples:
+        raise UserError(f"this client holds {node.num_samples} samples but enrolled with {bundle.samples}; the server "
+                        "would refuse its updates (re-enrol with the right --samples)")
+    handled = set(done)
+    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "waiting": None}
+    me, fed = bundle.client, bundle.federation
+
+    def save() -> None:
+        save_tensors(spath, node.state, {"federation": fed, "client": me, "done": json.dumps(done),
+                                         "format": "modfl-drop-client-state-1"})
+
+    for r, p in _events(layout):
+        tag = f"r{r:04d}-p{p}"
+        wpath = layout.work_path(r, p)
+        if f"{tag}:work" not in handled:
+            try:
+                work = open_message(wpath, bundle.server_key, {"federation": fed, "kind": "work", "sender": SERVER,
+                                                               "round": r, "phase": p, "base": None})
+            except Incomplete:
+                report["waiting"] = f"work of round {r} phase {p} (still syncing)"
+                break
+            except Rejected as e:
+                # never train on what the server did not sign; the server (or an operator) must fix the drop
+                raise UserError(f"{wpath}: refused ({e.reason}); not training on it") from None
+            body = work.body
+            if me in body["clients"]:
+                w = PhaseWork(r, p, work.phase_name, (node.client_id,), {k: v.clone() for k, v in work.tensors.items()},
+                              tuple(body["train_modules"]),
+                              None if body["train_keys"] is None else tuple(body["train_keys"]),
+                              tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
+                reply = node.work(w)
+                metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
+                upd = pack("update", reply.update, {"federation": fed, "round": r, "phase": p,
+                                                    "phase_name": work.phase_name, "sender": me,
+                                                    "base": work.digest,
+                                                    "body": {"samples": reply.num_samples, "seconds": reply.seconds,
+                                                             "metrics": metrics}}, bundle.key)
+                # keep a copy: until the phase closes, a lost or quarantined upload is published again
+                sent = state_dir / "sent" / f"{tag}.update.safetensors"
+                sent.parent.mkdir(parents=True, exist_ok=True)
+                publish(sent, upd)
+                _publish_update(layout, me, r, p, upd)
+                report["trained"].append(tag)
+                log(f"{me}: trained round {r} phase {p} ({work.phase_name}), update published")
+            done.append(f"{tag}:work")
+            handled.add(f"{tag}:work")
+            save()
+        if f"{tag}:broadcast" not in handled:
+            bpath = layout.broadcast_path(r, p)
+            try:
+                bc = open_message(bpath, bundle.server_key, {"federation": fed, "kind": "broadcast", "sender": SERVER,
+                                                             "round": r, "phase": p, "base": None})
+            except Incomplete:
+                sent = state_dir / "sent" / f"{tag}.update.safetensors"
+                if sent.exists() and _publish_update(layout, me, r, p, sent.read_bytes()):
+                    log(f"{me}: published round {r} phase {p}'s update again (it was missing from the drop)")
+                report["waiting"] = f"the end of round {r} phase {p}"
+                break
+            except Rejected as e:
+                raise UserError(f"{bpath}: refused ({e.reason}); not applying it") from None
+            if me in bc.body["clients"]:
+                node.receive({k: v.clone() for k, v in bc.tensors.items()})
+                report["applied"].append(tag)
+            done.append(f"{tag}:broadcast")
+            handled.add(f"{tag}:broadcast")
+            save()
+            (state_dir / "sent" / f"{tag}.update.safetensors").unlink(missing_ok=True)
+    return report
+
+
+def _publish_update(layout: DropLayout, me: str, r: int, p: int, data: bytes) -> bool:
+    """Publish (or re-publish) this client's update unless the drop already holds exactly it; True if written."""
+    upath = layout.update_path(me, r, p)
+    upath.parent.mkdir(parents=True, exist_ok=True)
+    if upath.exists() and upath.read_bytes() == data:
+        return False
+    publish(upath, data)
+    return True
+
+
+def watch(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData, device: str = "cpu",
+          poll_s: float = 10.0, log=print) -> None:
+    while True:
+        report = client_step(bundle_dir, drop, state_dir, data, device, log)
+        if not report["trained"] and not report["applied"]:
+            time.sleep(poll_s)

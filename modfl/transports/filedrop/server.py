@@ -1,0 +1,215 @@
+"""The server side of a file-drop federation: the `filedrop` Transport (docs/filedrop.md, "Rounds").
+
+Per phase the server publishes one signed work file (what to train, the tensors to download), then collects the
+participants' signed updates from their outboxes, and after aggregation publishes one signed broadcast file (possibly
+without tensors: it also marks that the phase closed). It never reads a client's data or state.
+
+Every step is idempotent. The federation loop checkpoints after each round; a killed server resumes from the last
+checkpoint and replays the round it was in: it re-publishes byte-identical work files (packing is deterministic),
+re-reads the same updates and re-aggregates them in client-id order, so nothing is counted twice and the result is
+bitwise that of an uninterrupted run. A phase closed at its deadline records its participants in the server's state
+directory (never in the drop), so a replay closes it the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable, Iterator, Mapping, Sequence
+
+import torch
+
+from modfl.core.transport import PhaseWork, Reply, Transport
+from modfl.errors import UserError
+from modfl.transports.filedrop.atomic import atomic_write
+from modfl.transports.filedrop.enrolment import ServerState
+from modfl.transports.filedrop.layout import DropLayout, scan
+from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, publish,
+                                               spec_of, tensors_digest)
+from modfl.transports.filedrop.names import SERVER
+from modfl.transports.filedrop.quarantine import quarantine
+
+CONFIG_FILE = "config.safetensors"
+HEADER_SLACK = 1 << 20
+
+
+class DropPending(Exception):
+    """`--once`: the phase is waiting for updates; the step is over (run the server again later)."""
+
+    def __init__(self, round: int, phase: int, waiting: Sequence[str]):
+        super().__init__(f"round {round} phase {phase}: waiting for {', '.join(waiting)}")
+        self.round, self.phase, self.waiting = round, phase, list(waiting)
+
+
+def config_path(layout: DropLayout) -> Path:
+    return layout.root / CONFIG_FILE
+
+
+def publish_config(layout: DropLayout, st: ServerState, config: Mapping, clients: Sequence[str]) -> None:
+    """The run's configuration and the client order, signed: a client builds its model and trainer from it."""
+    data = pack("config", {}, {"federation": st.federation, "round": 0, "phase": 0, "sender": SERVER, "base": "",
+                               "body": {"config": config, "clients": list(clients)}}, st.key)
+    path = config_path(layout)
+    if path.exists():
+        if path.read_bytes() == data:
+            return
+        raise UserError(f"{path}: the drop already holds another federation's configuration; use an empty drop")
+    publish(path, data)
+
+
+def read_config(layout: DropLayout, federation: str, server_key) -> tuple[dict, list[str]]:
+    path = config_path(layout)
+    try:
+        msg = open_message(path, server_key, {"federation": federation, "kind": "config", "sender": SERVER,
+                                              "round": 0, "phase": 0, "base": None})
+    except Incomplete:
+        raise UserError(f"{path}: not there yet (the server has not published the federation, or the drop is still "
+                        "syncing); try again later") from None
+    return dict(msg.body["config"]), list(msg.body["clients"])
+
+
+class FileDropTransport(Transport):
+    """Server side of the drop. `clients[i]` is the drop name of federation client i (enrolment order).
+
+    deadline_s/quorum: a phase closes when every participant answered, or once `deadline_s` seconds have passed since
+    its work file was published and at least `quorum` answered. `once`: never wait; raise DropPending instead.
+    `spawn(names, round, phase)`: run those clients' steps now (local subprocess clients of `modfl train`).
+    """
+
+    def __init__(self, layout: DropLayout, state: ServerState, clients: Sequence[str],
+                 template: Mapping[str, torch.Tensor], *, deadline_s: float | None = None, quorum: int | None = None,
+                 poll_s: float = 2.0, once: bool = False,
+                 spawn: Callable[[list[str], int, int], None] | None = None,
+                 log: Callable[[str], None] | None = None):
+        self.layout, self.st, self.names = layout, state, list(clients)
+        self.template = template
+        self.deadline_s, self.quorum, self.poll_s, self.once = deadline_s, quorum, poll_s, once
+        self.spawn, self.log = spawn, log or (lambda msg: None)
+        self._phase: tuple[int, int, str, str, tuple[int, ...]] | None = None
+        self._absent: tuple[int, ...] = ()
+        update_bytes = sum(t.numel() * t.element_size() for t in template.values())
+        self.limits = Limits(max_file_bytes=update_bytes + HEADER_SLACK)
+        layout.create(self.names)
+
+    # -- helpers ------------------------------------------------------------------------------------------------------------
+    def _fields(self, r: int, p: int, name: str, base: str, body: dict) -> dict:
+        return {"federation": self.st.federation, "round": r, "phase": p, "phase_name": name, "sender": SERVER,
+                "base": base, "body": body}
+
+    def _publish_once(self, path: Path, data: bytes) -> None:
+        if path.exists():
+            if path.read_bytes() != data:
+                raise UserError(f"{path}: differs from what this server publishes for that phase; the drop belongs "
+                                "to another run (use an empty drop per federation)")
+            return
+        publish(path, data)
+
+    def _closure_path(self, r: int, p: int) -> Path:
+        return self.st.state_dir / "closures" / f"r{r:04d}-p{p}.json"
+
+    # -- Transport -----------------------------------------------------------------------------------------------------------
+    def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
+        r, p = work.round, work.phase_index
+        body = {"clients": [self.names[c] for c in work.clients], "train_modules": list(work.train_modules),
+                "train_keys": None if work.train_keys is None else list(work.train_keys),
+                "upload_keys": list(work.upload_keys), "local_epochs": work.local_epochs,
+                "upload_values": work.upload_values, "download_digest": tensors_digest(work.download)}
+        data = pack("work", dict(work.download), self._fields(r, p, work.phase_name, "", body), self.st.key)
+        wpath = self.layout.work_path(r, p)
+        self._publish_once(wpath, data)
+        wd = digest(data)
+        self._phase = (r, p, work.phase_name, wd, tuple(work.clients))
+        self._absent = ()
+        closure = self._closure_path(r, p)
+        wanted = list(work.clients)
+        if closure.exists():
+            wanted = [c for c in wanted if self.names[c] in json.loads(closure.read_text())["participants"]]
+        spec = spec_of({k: self.template[k] for k in work.upload_keys})
+        pending = set(wanted)
+        if self.spawn is not None:
+            self.spawn([self.names[c] for c in sorted(pending)], r, p)
+        published = os.stat(wpath).st_mtime
+        while True:
+            for c in sorted(pending):
+                reply = self._read_update(c, r, p, wd, spec)
+                if reply is not None:
+                    pending.discard(c)
+                    yield reply
+            self._sweep(r, p)
+            if not pending:
+                return
+            if closure.exists():
+                raise UserError(f"{closure}: records participants whose updates are gone from the drop; "
+                                "restore them or start a new federation")
+            waited = time.time() - published
+            arrived = len(wanted) - len(pending)
+            if (self.deadline_s is not None and waited >= self.deadline_s
+                    and arrived >= (self.quorum or 1)):
+                got = [self.names[c] for c in wanted if c not in pending]
+                closure.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write(closure, json.dumps({"round": r, "phase": p, "participants": got,
+                                                  "absent": [self.names[c] for c in sorted(pending)]}).encode())
+                self.log(f"round {r} phase {p}: deadline reached, closing with {len(got)} of {len(wanted)} "
+                         f"(absent: {', '.join(self.names[c] for c in sorted(pending))})")
+                self._absent = tuple(sorted(pending))
+                return
+            if self.once:
+                raise DropPending(r, p, [self.names[c] for c in sorted(pending)])
+            time.sleep(self.poll_s)
+
+    def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
+        name = self.names[c]
+        path = self.layout.update_path(name, r, p)
+        if not os.path.lexists(path):
+            return None
+        try:
+            msg = open_message(path, self.st.client_key(name),
+                               {"federation": self.st.federation, "kind": "update", "sender": name, "round": r,
+                                "phase": p, "base": wd}, self.limits, spec=spec)
+            samples = self.st.check_samples(name, msg.body.get("samples"))
+        except Incomplete:
+            return None
+        except Rejected as e:
+            self.log(f"quarantined {path.name} of {name}: {e.reason}")
+            quarantine(self.layout, path, e.reason)
+            return None
+        metrics = msg.body.get("metrics") if isinstance(msg.body.get("metrics"), dict) else {}
+        metrics = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        seconds = msg.body.get("seconds")
+        seconds = float(seconds) if isinstance(seconds, (int, float)) and not isinstance(seconds, bool) else 0.0
+        # the tensors view the file's bytes; copy so the file may be moved or synced away later
+        return Reply(c, samples, {k: v.clone() for k, v in msg.tensors.items()}, seconds, metrics)
+
+    def _sweep(self, r: int, p: int) -> None:
+        """Quarantine what has no business in the drop: files in unenrolled clients' folders, and files in enrolled
+        outboxes that are not an update for a phase up to the current one (late updates of closed phases stay where
+        they are: they are never read again, and `modfl drop status` lists them as late)."""
+        for name in self.layout.listed_clients():
+            if name not in self.st.clients:
+                for f in list(scan(self.layout.client_dir(name))) + list(scan(self.layout.outbox(name))):
+                    quarantine(self.layout, f, f"client {name!r} is not enrolled in federation {self.st.federation}")
+                continue
+            for f in scan(self.layout.outbox(name)):
+                if not _is_update_name(f.name, r, p):
+                    quarantine(self.layout, f, "not an update file for a phase of this federation (expected "
+                                               "rNNNN-pK.update.safetensors)")
+
+    def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
+        assert self._phase is not None
+        r, p, name, wd, _ = self._phase
+        body = {"clients": [self.names[c] for c in clients]}
+        data = pack("broadcast", dict(tensors), self._fields(r, p, name, wd, body), self.st.key)
+        self._publish_once(self.layout.broadcast_path(r, p), data)
+
+    def absent(self) -> tuple[int, ...]:
+        return self._absent
+
+
+def _is_update_name(fname: str, r: int, p: int) -> bool:
+    import re
+    m = re.fullmatch(r"r(\d{4,})-p(\d+)\.update\.safetensors", fname)
+    if not m:
+        return False
+    return (int(m.group(1)), int(m.group(2))) <= (r, p) or int(m.group(1)) <= r + 1
