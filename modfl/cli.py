@@ -118,25 +118,29 @@ def train(
         display.summary(summary)
 
 
-@app.command()
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def cost(
+    ctx: typer.Context,
     model: Optional[str] = typer.Option(None, help="model plugin"),
     preset: Optional[str] = typer.Option(None, help="model preset"),
     clients: int = typer.Option(20, help="number of clients n"),
     rounds: int = typer.Option(10, help="rounds R"),
-    strategy: Optional[list[str]] = typer.Option(None, help="methods to estimate (default: the paper's set)"),
+    strategy: Optional[list[str]] = typer.Option(None, help="methods to estimate: a strategy name or a paper label "
+                                                 "(t2, a3, m35; default: the paper's set)"),
+    seed: int = typer.Option(0, help="run seed (for strategies whose plan depends on it, e.g. FedLAMA's cohorts)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes)."""
+    """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes). Strategy
+    options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5)."""
     from modfl.reporting.cost import estimate_methods
-    rows = estimate_methods(model, preset, clients, rounds, strategy)
+    rows = estimate_methods(model, preset, clients, rounds, strategy, _parse_extra(list(ctx.args)), seed)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
     t = Table(title=f"communication cost, n={clients}, R={rounds} (GB = 1e9 bytes)")
     for c in ("method", "strategy", "GB", "bytes", "", "formula"):
         t.add_column(c, justify="right" if c in ("GB", "bytes") else "left")
-    notes = []
+    notes: dict[str, list] = {}           # note text -> [number, methods]: one footnote per distinct note
     for r in rows:
         if r["bytes_low"] is None:
             t.add_row(escape(r["method"]), escape(r["strategy"]), "-", "-", "", escape(r["note"]))
@@ -145,13 +149,14 @@ def cost(
         g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
         mark = ""
         if r["note"]:
-            notes.append(f"[{len(notes) + 1}] {r['method']}: {r['note']}")
-            mark = f"[{len(notes)}]"
+            entry = notes.setdefault(r["note"], [len(notes) + 1, []])
+            entry[1].append(r["method"])
+            mark = f"[{entry[0]}]"
         t.add_row(escape(r["method"]), escape(r["strategy"]), g, b, "exact" if r["exact"] else f"bound {mark}",
                   escape(r["formula"]))
     out.print(t)
-    for n in notes:
-        out.print(escape(n), highlight=False)
+    for text, (num, methods) in notes.items():
+        out.print(escape(f"[{num}] {', '.join(methods)}: {text}"), highlight=False)
 
 
 @app.command()
@@ -199,8 +204,10 @@ def models(
 
 
 @app.command(name="plugins")
-def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
-    """List plugins: group, name, distribution, version, and the load error of a broken one."""
+def plugins_cmd(as_json: bool = typer.Option(False, "--json"),
+                verbose: bool = typer.Option(False, "--verbose", "-v", help="show the traceback of each broken plugin")
+                ) -> None:
+    """List plugins: group, name, distribution, version, and the load error (file:line) of a broken one."""
     from modfl.core import plugins
     rows = plugins.inspect_all()
     if as_json:
@@ -215,6 +222,11 @@ def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
         t.add_row(r.group, escape(r.name), escape(r.distribution), escape(r.version),
                   f"[red]error: {escape(r.error)}[/]" if r.error else escape(r.description))
     out.print(t)
+    if verbose:
+        for r in rows:
+            if r.error and r.detail:
+                err.print(f"--- {r.group} {escape(r.name)} ---")
+                err.print(escape(r.detail), highlight=False)
 
 
 def _mount_commands() -> None:

@@ -221,6 +221,7 @@ def start_run(config: dict, hooks: Hooks | None = None) -> tuple[Assembled, Path
     rd = RunDir.create(Path(run["out"]), name, date)
     try:
         asm = Assembled(config, rd, hooks)
+        asm.federation.check_first_phase()
     except BaseException:
         # nothing was trained: do not leave an empty run directory behind
         shutil.rmtree(rd.path, ignore_errors=True)

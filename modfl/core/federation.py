@@ -80,6 +80,14 @@ class Federation:
         self.state = RunState(compute_s={c: 0.0 for c in self.client_ids})
         self.metrics_lines: list[dict] = []
 
+    def check_first_phase(self) -> None:
+        """Plan the next round's first phase on a copy of the strategy, so a strategy that names an unknown module
+        (or key, or client) is refused before the untrained-model evaluation and before anything is trained."""
+        import copy
+        probe = copy.deepcopy(self.strategy)
+        plan_phase(self.ctx, probe.begin_round(self.state.next_round),
+                   where=f"strategy {self.strategy.label()}, round {self.state.next_round}")
+
     # -- the loop -----------------------------------------------------------------------------------------------------------
     def run(self) -> dict:
         t_start = time.perf_counter() - self.state.wall_s

@@ -8,7 +8,10 @@ registry to modfl's own distribution (third-party plugins are not even listed).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import traceback
 from dataclasses import dataclass, field
 from importlib import metadata
 from typing import Any, Callable
@@ -123,6 +126,7 @@ class PluginInfo:
     distribution: str
     version: str
     error: str | None = None
+    detail: str = ""                # the traceback of a failed import (modfl plugins --verbose)
     description: str = ""
     entry_point: Any = field(default=None, repr=False)
 
@@ -177,10 +181,14 @@ def load(kind: str, name: str):
         raise PluginError(f"unknown {singular} {name!r}; known {kind}: {known}")
     info = plugins[name]
     try:
-        obj = info.entry_point.load()
-    except Exception as e:  # a broken third-party plugin must not take the CLI down
-        raise PluginError(f"{singular} plugin {name!r} ({info.distribution}) failed to load: "
-                          f"{type(e).__name__}: {e}") from None
+        obj = _isolated_load(info.entry_point)
+    except BaseException as e:  # a broken third-party plugin must not take the CLI down (not even with sys.exit)
+        if isinstance(e, KeyboardInterrupt):
+            raise
+        err = PluginError(f"{singular} plugin {name!r} ({info.distribution}) failed to load at {_where(e)}: "
+                          f"{type(e).__name__}: {e}")
+        err.detail = "".join(traceback.format_exception(type(e), e, e.__traceback__))
+        raise err from None
     want = SPEC_TYPES[kind]
     if not isinstance(obj, want):
         raise PluginError(f"{singular} plugin {name!r} ({info.distribution}): entry point {info.value} resolves to "
@@ -190,6 +198,24 @@ def load(kind: str, name: str):
                           f"the entry point name and spec name must agree")
     _cache[key] = obj
     return obj
+
+
+def _isolated_load(entry_point):
+    """Import a plugin with its prints sent to stderr, so `--json` output on stdout stays parseable."""
+    with contextlib.redirect_stdout(sys.stderr):
+        return entry_point.load()
+
+
+def _where(e: BaseException) -> str:
+    """file:line where a plugin's import failed: the innermost frame outside Python's import machinery."""
+    if isinstance(e, SyntaxError) and e.filename:
+        return f"{e.filename}:{e.lineno}"
+    frames = [f for f in traceback.extract_tb(e.__traceback__)
+              if "importlib" not in f.filename and not f.filename.startswith("<frozen")]
+    if not frames:
+        return "import"
+    f = frames[-1]
+    return f"{f.filename}:{f.lineno}"
 
 
 def inspect_all() -> list[PluginInfo]:
@@ -203,7 +229,9 @@ def inspect_all() -> list[PluginInfo]:
                     spec = load(kind, name)
                     info.description = spec.description
                 except PluginError as e:
-                    info.error = str(e).split(": ", 1)[-1] if "failed to load" in str(e) else str(e)
+                    info.error = (str(e).split(" failed to load ", 1)[-1] if " failed to load " in str(e)
+                                  else str(e))
+                    info.detail = getattr(e, "detail", "")
             rows.append(info)
         rows.extend(shadowed)
     return rows

@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from typing import Sequence
 
 from modfl.core import plugins
+from modfl.core.params import resolve_params
 from modfl.core.plan import build_context
 from modfl.errors import ConfigError, UserError
 
@@ -33,7 +34,7 @@ def method_strategy(method: str):
     return method, {}
 
 
-def context_for(model_name: str | None, preset: str | None, clients: int, rounds: int):
+def context_for(model_name: str | None, preset: str | None, clients: int, rounds: int, seed: int = 0):
     from modfl.session import DEFAULT_MODEL
     mspec = plugins.load("models", model_name or DEFAULT_MODEL)
     preset = preset or mspec.default_preset
@@ -43,7 +44,7 @@ def context_for(model_name: str | None, preset: str | None, clients: int, rounds
         raise ConfigError("--clients must be >= 1 and --rounds >= 0")
     model = mspec.factory(preset)
     # the estimates are closed forms in n; sample counts only weight the mean, so 1 per client is as good as any
-    return build_context(model.partition(), model.state_dict(), clients, _UnitSamples(clients), rounds, 1, 0)
+    return build_context(model.partition(), model.state_dict(), clients, _UnitSamples(clients), rounds, 1, seed)
 
 
 class _UnitSamples(Mapping):
@@ -64,10 +65,15 @@ class _UnitSamples(Mapping):
         return self.n
 
 
-def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None) -> list[dict]:
-    ctx = context_for(model_name, preset, clients, rounds)
+def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None,
+                     options: Mapping[str, object] | None = None, seed: int = 0) -> list[dict]:
+    """One row per method. `options` are strategy parameters as `modfl train` takes them (`--phi 3`): each method
+    gets those its strategy declares, and an option no method's strategy declares is an error."""
+    ctx = context_for(model_name, preset, clients, rounds, seed)
     explicit = bool(methods)
     methods = list(methods) if methods else list(PAPER_METHODS)
+    options = dict(options or {})
+    used: set[str] = set()
     rows = []
     for method in methods:
         name, params = method_strategy(method)
@@ -76,6 +82,10 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
                 continue  # e.g. fedlama when that plugin is not installed
         try:
             spec = plugins.load("strategies", name)
+            declared = {p.name for p in spec.params}
+            mine = {k: v for k, v in options.items() if k in declared}
+            used |= set(mine)
+            params = resolve_params(spec.params, {**mine, **params}, f"strategy {name}")
             strat = spec.factory(**params)
             strat.setup(ctx)
             est = strat.estimate_cost(ctx)
@@ -92,4 +102,8 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
         rows.append({"method": strat.label() if method == name else method, "strategy": name,
                      "bytes_low": est.low, "bytes_high": est.high, "gb_low": est.low / 1e9, "gb_high": est.high / 1e9,
                      "exact": est.exact, "formula": est.formula, "note": est.note})
+    unused = sorted(set(options) - used)
+    if unused:
+        raise ConfigError(f"unknown option(s) {', '.join('--' + k.replace('_', '-') for k in unused)} for the methods "
+                          f"{', '.join(methods)}; see modfl train --strategy NAME --help for a strategy's options")
     return rows

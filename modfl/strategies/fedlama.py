@@ -321,10 +321,14 @@ class FedLAMA(Strategy):
         low = m * per_client_low + (m * w if R else 0)
         high = m * per_client_high + (m * w if R else 0) + catchup_high
         shapes_known = bool(self.shapes)
-        note = (f"intervals adapt to the measured layer discrepancy, so the cost can only be bounded in advance: "
-                f"every layer syncs in rounds 1..{min(a, R)} and in every round divisible by {phi}; in the "
-                f"{partial_rounds} other round(s) the relaxed layers stay local (low: all eligible layers relaxed, high: "
-                f"{'the smallest one' if self.include_crossing else 'none'})")
+        if partial_rounds:
+            note = (f"intervals adapt to the measured layer discrepancy, so the cost can only be bounded in advance: "
+                    f"every layer syncs in rounds 1..{min(a, R)} and in every round divisible by {phi}; in the "
+                    f"other {partial_rounds} round(s) the relaxed layers stay local (low: all eligible layers "
+                    f"relaxed, high: {'the smallest one' if self.include_crossing else 'none'})")
+        else:
+            note = (f"with {R} round(s), warm-up {self.warmup_rounds} and phi {phi}, every layer syncs in every round "
+                    "(no round is left in which a relaxed layer could stay local)")
         if m < n:
             note += f"; up to {min(m, n - m)} re-joining client(s) per block download the full model"
         if not shapes_known:

@@ -86,4 +86,4 @@ def zeta_cost_bounds(ctx: StrategyContext, zeta: int):
     lo, hi = two_phase_cost(ctx, lo_b), two_phase_cost(ctx, hi_b)
     return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
                         note="M~ is chosen each round, so the cost lies between the smallest and the largest "
-                             f"{zeta}-module subset")
+                             "zeta-module subset (zeta = the method's number)")
