@@ -2,40 +2,24 @@
 
 Determinism matters because the synthetic benchmark promises "same seed -> identical files": numpy's
 `savez` stamps the wall-clock time into every zip member and scipy's `savemat` into the MAT header, so
-both are wrapped here. Readers turn every malformed file into a one-line `DataError` naming the file.
+both are wrapped here. Every file is written with `modfl.core.atomic.atomic_write_bytes` (atomic and durable, the
+rule of every modfl writer). Readers turn every malformed file into a one-line `DataError` naming the file.
 """
 
 from __future__ import annotations
 
 import io
-import os
 import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from modfl.core.atomic import atomic_write_bytes
 from modfl.errors import DataError
 
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _MAT_HEADER = b"MATLAB 5.0 MAT-file, written by modfl (deterministic header)"
-
-
-def atomic_write_bytes(path: Path, data: bytes, durable: bool = False) -> None:
-    """Write via a sibling temp file and rename, so a reader never sees a half-written file.
-
-    `durable` also fsyncs before the rename (for commit markers such as a manifest; bulk data skips it,
-    because a root only counts as complete once its manifest is durably written).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        if durable:
-            f.flush()
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def npz_bytes(arrays: dict[str, np.ndarray], compress: bool = True) -> bytes:

@@ -22,7 +22,8 @@ import numpy as np
 
 from modfl.errors import DataError, UserError
 from modfl.grasp import layout
-from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
+from modfl.core.atomic import atomic_write_bytes
+from modfl.grasp.fileio import annotation_xml, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import frame_cloud
 
 GENERATOR_VERSION = 5
@@ -367,8 +368,7 @@ def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = T
     atomic_write_bytes(root / layout.LIBRARY_JSON, _library_json(p))
     manifest = {"format": "modfl-synthetic-graspnet", "generator_version": GENERATOR_VERSION, "key": p.key(),
                 "params": params, "files": _digests(root)}
-    atomic_write_bytes(root / layout.MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode(),
-                       durable=True)
+    atomic_write_bytes(root / layout.MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
     return root
 
 
