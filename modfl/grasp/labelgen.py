@@ -21,7 +21,7 @@ from modfl.grasp.pointcloud import frame_cloud
 from modfl.grasp.reader import list_frames, list_scenes, read_meta
 
 
-def build_training_labels(root: str | Path, camera: str = "kinect", scene_ids: Iterable[int] | None = None,
+def build_training_labels(root: str | Path, camera: str = layout.DEFAULT_CAMERA, scene_ids: Iterable[int] | None = None,
                           overwrite: bool = False, remove_outlier: bool = True,
                           on_scene: Callable[[int], None] | None = None) -> int:
     """Write missing economic labels (per scene) and graspness (per frame); returns the number of files written."""

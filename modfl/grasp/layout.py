@@ -11,8 +11,10 @@ from pathlib import Path
 from modfl.errors import DataError
 
 CAMERAS = ("kinect", "realsense")
+DEFAULT_CAMERA = "kinect"
 
-# GraspNet-1B split ranges (graspnetAPI / graspnet-baseline); membership is by scene id only.
+# GraspNet-1B split ranges (graspnetAPI / graspnet-baseline); membership is by scene id only. This is the one table of
+# them: the reader, the synthetic writer, the task and the evaluator all derive their splits from it.
 SPLIT_RANGES: dict[str, range] = {
     "train": range(0, 100),
     "test": range(100, 190),
@@ -21,6 +23,9 @@ SPLIT_RANGES: dict[str, range] = {
     "test_novel": range(160, 190),
 }
 SPLIT_ALIASES = {"seen": "test_seen", "similar": "test_similar", "novel": "test_novel"}
+# the evaluation's groups, in graspnetAPI's order (its eval_seen / eval_similar / eval_novel)
+EVAL_SPLITS = ("seen", "similar", "novel")
+EVAL_SPLIT_RANGES: dict[str, range] = {name: SPLIT_RANGES[SPLIT_ALIASES[name]] for name in EVAL_SPLITS}
 
 # Upstream sample intrinsics (utils.get_camera_intrinsic); the per-scene camK.npy is the authority.
 DEFAULT_INTRINSICS = {
@@ -41,11 +46,17 @@ def split_range(split: str) -> range:
     return SPLIT_RANGES[key]
 
 
-def split_of_scene(scene_id: int) -> str:
-    for name in ("train", "test_seen", "test_similar", "test_novel"):
-        if scene_id in SPLIT_RANGES[name]:
+def eval_split_of(scene_id: int) -> str | None:
+    """The test split ("seen", "similar", "novel") holding `scene_id`, or None for a train or custom scene."""
+    for name, ids in EVAL_SPLIT_RANGES.items():
+        if scene_id in ids:
             return name
-    return "custom"
+    return None
+
+
+def eval_split_ranges_text() -> str:
+    """The test splits' scene ids for messages: "seen 100-129, similar 130-159, novel 160-189"."""
+    return ", ".join(f"{name} {ids.start}-{ids.stop - 1}" for name, ids in EVAL_SPLIT_RANGES.items())
 
 
 def check_camera(camera: str) -> str:

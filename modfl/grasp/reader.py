@@ -120,7 +120,7 @@ class GraspNetFrames:
         root: str | Path,
         split: str | None = "train",
         scene_ids: Iterable[int] | None = None,
-        camera: str = "kinect",
+        camera: str = layout.DEFAULT_CAMERA,
         num_points: int = 20000,
         augment: bool = False,
         labels: bool = True,

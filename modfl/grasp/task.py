@@ -28,7 +28,7 @@ from modfl.grasp.partition import partition_scenes, scene_family_mix
 from modfl.grasp.reader import GraspNetFrames, list_scenes
 from modfl.grasp import layout
 
-EVAL_SPLITS = ("seen", "similar", "novel")
+EVAL_SPLITS = layout.EVAL_SPLITS
 
 
 def cache_dir() -> Path:
@@ -61,8 +61,8 @@ class GPDTask(Task):
     primary_metric = "AP"
 
     def __init__(self, num_clients: int, seed: int, data_root: str = "", synth_preset: str = "default",
-                 scenes_per_client: int = 0, partition: str = "iid", camera: str = "kinect", num_points: int = 0,
-                 top_k: int = 50, batch_size: int = 2, augment: bool = True, eval_frames: int = 0,
+                 scenes_per_client: int = 0, partition: str = "iid", camera: str = layout.DEFAULT_CAMERA,
+                 num_points: int = 0, top_k: int = 50, batch_size: int = 2, augment: bool = True, eval_frames: int = 0,
                  contacts: str = "sdf", hints: dict | None = None):
         hints = hints or {}
         self.batch_size = batch_size
@@ -170,7 +170,7 @@ PLUGIN = TaskSpec(
         Param("scenes_per_client", int, 0, "train scenes per client (0: all train scenes split evenly)", min=0),
         Param("partition", str, "iid", "client partition: iid or family (non-IID by object family)",
               choices=("iid", "family")),
-        Param("camera", str, "kinect", "camera", choices=("kinect", "realsense")),
+        Param("camera", str, layout.DEFAULT_CAMERA, "camera", choices=layout.CAMERAS),
         Param("num_points", int, 0, "points sampled per frame (0: the model's)", min=0),
         Param("top_k", int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1),
         Param("batch_size", int, 2, "local batch size (scenes)", min=1),

@@ -20,7 +20,8 @@ from modfl.errors import UserError
 from modfl.grasp.eval.dump import EvalReport, SceneResult
 from modfl.grasp.eval.frame import FrameResult, evaluate_frame
 from modfl.grasp.eval.predict import iter_predictions, save_dump_frame
-from modfl.grasp.eval.scene import SceneLoader, scenes_in_root, split_of
+from modfl.grasp import layout
+from modfl.grasp.eval.scene import SceneLoader, scenes_in_root
 
 _ROUND_FILE = re.compile(r"^round_(\d+)\.safetensors$")
 
@@ -146,7 +147,7 @@ def evaluate_checkpoint(
     cfg = run_config(run_dir)
     data_root = data_root_of(run_dir, cfg, root)
     task = cfg.get("task", {}) if isinstance(cfg.get("task"), dict) else {}
-    camera = camera or task.get("camera") or "kinect"
+    camera = camera or task.get("camera") or layout.DEFAULT_CAMERA
     spec, model, meta = load_model(cfg, weights, device)
     num_points = int(task.get("num_points") or 0)
     if not num_points and spec.task_hints is not None:
@@ -155,7 +156,7 @@ def evaluate_checkpoint(
 
     scene_ids = scenes_in_root(data_root, split)
     if not scene_ids:
-        raise UserError(f"{data_root}: holds no test scene of split {split!r} (seen 100-129, similar 130-159, novel 160-189)")
+        raise UserError(f"{data_root}: holds no test scene of split {split!r} ({layout.eval_split_ranges_text()})")
     frames = GraspNetFrames(data_root, scene_ids=scene_ids, camera=camera, num_points=num_points,
                             augment=False, labels=False, seed=0)
     loader = SceneLoader(data_root, camera)
@@ -174,7 +175,7 @@ def evaluate_checkpoint(
             acc["counts"][k] = acc["counts"].get(k, 0) + v
         if on_frame is not None:
             on_frame(scene_id, ann_id, res)
-    scenes = [SceneResult(s, split_of(s), a["frames"], np.stack(a["precision"]), a["counts"])
+    scenes = [SceneResult(s, layout.eval_split_of(s), a["frames"], np.stack(a["precision"]), a["counts"])
               for s, a in sorted(per_scene.items())]
     info = {
         "checkpoint": str(weights),

@@ -14,21 +14,15 @@ from typing import Optional
 import typer
 
 from modfl.errors import UserError
+from modfl.grasp import layout
 
 app = typer.Typer(help="Score grasps with GraspNet AP (graspnetAPI's procedure).", no_args_is_help=False,
                   add_completion=False, pretty_exceptions_enable=False)
 
 
-class Split(str, Enum):
-    seen = "seen"
-    similar = "similar"
-    novel = "novel"
-    all = "all"
-
-
-class Camera(str, Enum):
-    kinect = "kinect"
-    realsense = "realsense"
+# choices from the one table of splits and cameras (modfl.grasp.layout)
+Split = Enum("Split", {name: name for name in (*layout.EVAL_SPLITS, "all")}, type=str)
+Camera = Enum("Camera", {name: name for name in layout.CAMERAS}, type=str)
 
 
 class Table(str, Enum):
@@ -151,7 +145,7 @@ def command(
             raise UserError("--dump needs --root ROOT, the GraspNet-format root the grasps were predicted on")
         if save_dump is not None:
             raise UserError("--save-dump writes a model's predictions; it goes with CHECKPOINT, not --dump")
-        run_dump_eval(dump, root, split.value, cam or "kinect", top_k, table.value, json_out, quiet, contacts.value)
+        run_dump_eval(dump, root, split.value, cam or layout.DEFAULT_CAMERA, top_k, table.value, json_out, quiet, contacts.value)
         return
     run_checkpoint_eval(checkpoint, split.value, root, top_k, save_dump, cam, table.value, contacts.value,
                         batch_size, device, max_frames, json_out, quiet)

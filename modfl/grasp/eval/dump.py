@@ -15,11 +15,10 @@ import numpy as np
 
 from modfl.errors import DataError
 from modfl.grasp.eval.frame import FrameResult, evaluate_frame
-from modfl.grasp.eval.scene import SPLITS, SceneLoader, scenes_in_root, split_of
+from modfl.grasp import layout
+from modfl.grasp.eval.scene import SceneLoader, scenes_in_root
 from modfl.grasp.forceclosure import FRICTION_COEFS
 from modfl.grasp.geometry import GRASP_ARRAY_WIDTH
-
-GROUPS = ("seen", "similar", "novel")
 
 
 @dataclass
@@ -76,7 +75,7 @@ class EvalReport:
             "table": self.table,
             "contacts": self.contacts,
             "friction_coefs": [float(c) for c in FRICTION_COEFS],
-            "groups": {g: self.group_summary(g) for g in (*GROUPS, "overall")},
+            "groups": {g: self.group_summary(g) for g in (*layout.EVAL_SPLITS, "overall")},
             "scenes_scored": len(self.scenes),
             "frames_scored": int(sum(len(s.frame_ids) for s in self.scenes)),
             **self.info,
@@ -120,14 +119,14 @@ def evaluate_scene(
             counts[k] = counts.get(k, 0) + v
         if on_frame is not None:
             on_frame(scene_id, ann_id, res)
-    return SceneResult(scene_id, split_of(scene_id), frames, np.stack(precision), counts)
+    return SceneResult(scene_id, layout.eval_split_of(scene_id), frames, np.stack(precision), counts)
 
 
 def evaluate_dump(
     dump_dir: Path,
     root: Path,
     split: str = "all",
-    camera: str = "kinect",
+    camera: str = layout.DEFAULT_CAMERA,
     top_k: int = 50,
     table: str = "points",
     on_frame: Callable[[int, int, FrameResult], None] | None = None,
@@ -141,8 +140,8 @@ def evaluate_dump(
         raise DataError(f"{root}: no scenes/ folder; pass a GraspNet-format root (--root)")
     scene_ids = scenes_in_root(root, split)
     if not scene_ids:
-        ranges = ", ".join(f"{k} {r.start}-{r.stop - 1}" for k, r in SPLITS.items())
-        raise DataError(f"{root}: holds no test scene of split {split!r} (scene ids: {ranges})")
+        raise DataError(f"{root}: holds no test scene of split {split!r} "
+                        f"(scene ids: {layout.eval_split_ranges_text()})")
     loader = SceneLoader(root, camera)
     scenes = [evaluate_scene(loader, dump_dir, s, top_k, table, on_frame, contacts) for s in scene_ids]
     return EvalReport(camera=camera, split=split, top_k=top_k, table=table, scenes=scenes, contacts=contacts,

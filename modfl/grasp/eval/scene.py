@@ -27,14 +27,9 @@ from typing import Optional
 import numpy as np
 
 from modfl.errors import DataError
+from modfl.grasp import layout
 
 VOXEL_SIZE = 0.008
-SPLITS = {
-    "seen": range(100, 130),
-    "similar": range(130, 160),
-    "novel": range(160, 190),
-}
-CAMERAS = ("kinect", "realsense")
 
 
 @dataclass
@@ -236,8 +231,7 @@ class SceneLoader:
     """Frame geometries of one scene and camera; object models are cached across scenes by id."""
 
     def __init__(self, root: Path, camera: str, model_cache: dict[int, ObjectModel] | None = None):
-        if camera not in CAMERAS:
-            raise DataError(f"unknown camera {camera!r}; GraspNet cameras are kinect and realsense")
+        layout.check_camera(camera)
         self.root = Path(root)
         self.camera = camera
         self.models = {} if model_cache is None else model_cache
@@ -312,16 +306,9 @@ class SceneLoader:
 def scenes_in_root(root: Path, split: str) -> list[int]:
     """Scene ids of the split (seen/similar/novel/all) that exist under ``root/scenes``."""
     if split == "all":
-        wanted = [s for r in SPLITS.values() for s in r]
-    elif split in SPLITS:
-        wanted = list(SPLITS[split])
+        wanted = [s for r in layout.EVAL_SPLIT_RANGES.values() for s in r]
+    elif split in layout.EVAL_SPLIT_RANGES:
+        wanted = list(layout.EVAL_SPLIT_RANGES[split])
     else:
-        raise DataError(f"unknown split {split!r}; use seen, similar, novel or all")
-    return [s for s in wanted if (Path(root) / "scenes" / f"scene_{s:04d}").is_dir()]
-
-
-def split_of(scene_id: int) -> str | None:
-    for name, r in SPLITS.items():
-        if scene_id in r:
-            return name
-    return None
+        raise DataError(f"unknown split {split!r}; use {', '.join(layout.EVAL_SPLITS)} or all")
+    return [s for s in wanted if layout.scene_dir(root, s).is_dir()]

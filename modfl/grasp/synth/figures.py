@@ -41,7 +41,7 @@ def gripper_mesh(R: np.ndarray, t: np.ndarray, width: float, depth: float, g=GRA
     return np.concatenate(vs), np.concatenate(fs)
 
 
-def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, camera: str = "kinect",
+def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, camera: str = layout.DEFAULT_CAMERA,
                    n_grasps: int = 6, seed: int = 0) -> list[Path]:
     import matplotlib
 

@@ -27,8 +27,6 @@ from modfl.grasp.fileio import annotation_xml, load_npz, save_mat, save_npy, sav
 from modfl.grasp.pointcloud import frame_cloud
 
 GENERATOR_VERSION = 5
-SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
-SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 
 
 @dataclass(frozen=True)
@@ -49,13 +47,14 @@ class SynthParams:
     model_points: int = 3000  # dense samples written to nontextured.ply
     collision_voxel: float = 0.008
     sdf_cells: int = 32
-    camera: str = "kinect"
+    camera: str = layout.DEFAULT_CAMERA
     seed: int = 0
 
     def validate(self) -> "SynthParams":
         for split, n in (("train", self.train_scenes), ("test_seen", self.test_scenes)):
-            if not 0 <= n <= SPLIT_CAP[split]:
-                raise UserError(f"{split} scenes = {n}: GraspNet's id range allows 0..{SPLIT_CAP[split]}; choose fewer scenes")
+            cap = len(layout.SPLIT_RANGES[split])
+            if not 0 <= n <= cap:
+                raise UserError(f"{split} scenes = {n}: GraspNet's id range allows 0..{cap}; choose fewer scenes")
         if self.train_scenes + self.test_scenes == 0:
             raise UserError("no scenes requested; pass --scenes N with N >= 1")
         if self.views < 1:
@@ -80,12 +79,12 @@ class SynthParams:
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     def scene_ids(self) -> dict[str, list[int]]:
-        return {
-            "train": list(range(self.train_scenes)),
-            "test_seen": list(range(100, 100 + self.test_scenes)),
-            "test_similar": list(range(130, 130 + self.test_scenes)),
-            "test_novel": list(range(160, 160 + self.test_scenes)),
-        }
+        # the first scenes of each GraspNet range; every test split gets the same count
+        ids = {"train": list(layout.SPLIT_RANGES["train"][: self.train_scenes])}
+        for name in layout.EVAL_SPLITS:
+            key = layout.SPLIT_ALIASES[name]
+            ids[key] = list(layout.SPLIT_RANGES[key][: self.test_scenes])
+        return ids
 
 
 PRESETS: dict[str, SynthParams] = {
@@ -358,7 +357,7 @@ def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = T
     stages = {
         "objects": [("object", params, str(root), i, 0) for i in range(p.n_objects)],
         "train": [("scene", params, str(root), "train", s) for s in ids["train"]],
-        "test": [("scene", params, str(root), split, s) for split in ("test_seen", "test_similar", "test_novel") for s in ids[split]],
+        "test": [("scene", params, str(root), split, s) for split in ids if split != "train" for s in ids[split]],
     }
     names = {"objects": "object labels", "train": "train scenes", "test": "test scenes"}
     t = {}
