@@ -153,3 +153,17 @@ def test_from_mesh_and_bad_grids():
         SignedDistanceGrid(np.zeros((3, 3, 3)), np.zeros(3), 0.0)
     with pytest.raises(DataError, match="at least 2 voxels"):
         SignedDistanceGrid(np.zeros((3, 3)), np.zeros(3), 0.01)
+
+
+def test_sdf_does_not_import_forceclosure_back():
+    # the contact type lives in modfl.grasp.contacts, so the SDF backend and force closure import one way only
+    import subprocess
+    import sys
+
+    code = "import sys, modfl.grasp.sdf; sys.exit('modfl.grasp.forceclosure' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+    from modfl.grasp.contacts import Contacts
+    from modfl.grasp import forceclosure
+
+    assert forceclosure.Contacts is Contacts
+    assert isinstance(sdf_contacts(sphere_sdf(), np.zeros((1, 3)), np.array([[1.0, 0, 0]]), [0.08]), Contacts)

@@ -24,15 +24,6 @@ def clone_state(state: Mapping[str, torch.Tensor]) -> State:
     return {k: v.detach().clone() for k, v in state.items()}
 
 
-def merge_into(target: dict[str, torch.Tensor], part: Mapping[str, torch.Tensor]) -> None:
-    """Overwrite `target`'s tensors in place with `part` (shapes and dtypes must match)."""
-    for k, v in part.items():
-        t = target[k]
-        if t.shape != v.shape:
-            raise ValueError(f"tensor {k}: shape {tuple(v.shape)} does not match {tuple(t.shape)}")
-        t.copy_(v)
-
-
 def delta(after: Mapping[str, torch.Tensor], before: Mapping[str, torch.Tensor], keys: Iterable[str]) -> State:
     """w_after - w_before for `keys`, in float32 or wider (the update a client uploads)."""
     return {k: (after[k].detach() - before[k].detach()) for k in keys}

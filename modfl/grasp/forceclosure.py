@@ -17,20 +17,12 @@ Two contact backends, chosen by the surface object passed in:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from modfl.grasp.contacts import Contacts
+from modfl.grasp.sdf import SignedDistanceGrid, sdf_contacts
+
 FRICTION_COEFS = np.array([0.2, 0.4, 0.6, 0.8, 1.0, 1.2])
-
-
-@dataclass(frozen=True)
-class Contacts:
-    """Jaw contacts of G grasps; rows where ``found`` is False hold NaN."""
-
-    found: np.ndarray  # (G,) bool, both jaws hit the surface within the opening width
-    points: np.ndarray  # (G, 2, 3) contact points
-    normals: np.ndarray  # (G, 2, 3) unit surface normals at the contacts (sign irrelevant)
 
 
 def make_raycasting_scene(mesh):
@@ -51,8 +43,6 @@ def make_raycasting_scene(mesh):
 
 def find_contacts(scene, centers: np.ndarray, axes: np.ndarray, widths: np.ndarray) -> Contacts:
     """Contacts of jaws closing from ``centers ± widths/2 · axes`` towards the centres, on a mesh or an SDF."""
-    from modfl.grasp.sdf import SignedDistanceGrid, sdf_contacts
-
     if isinstance(scene, SignedDistanceGrid):
         return sdf_contacts(scene, centers, axes, widths)
     import open3d as o3d
@@ -102,11 +92,6 @@ def min_friction_from_angles(max_angle: np.ndarray, coefs: np.ndarray = FRICTION
     passes = max_angle[..., None] <= np.arctan(coefs)  # NaN compares False
     first = np.argmax(passes, axis=-1)
     return np.where(passes.any(axis=-1), coefs[first], -1.0)
-
-
-def mu_min_from_angles(max_angle: np.ndarray) -> np.ndarray:
-    """The continuous minimum friction tan(max α) that closes the grasp (inf when no contacts)."""
-    return np.where(np.isfinite(max_angle), np.tan(np.nan_to_num(max_angle, nan=np.pi / 2)), np.inf)
 
 
 def grasp_centers_and_axes(rotations: np.ndarray, translations: np.ndarray, depths: np.ndarray):

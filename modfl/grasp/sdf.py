@@ -24,7 +24,7 @@ for all grasps at once:
   3×3×3 stencil); the normal is the direction of least spread. Its sign never matters (Nguyen's test
   uses |n·d|).
 
-Contacts and normals are returned in the object frame as :class:`modfl.grasp.forceclosure.Contacts`.
+Contacts and normals are returned in the object frame as :class:`modfl.grasp.contacts.Contacts`.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from modfl.errors import DataError
+from modfl.grasp.contacts import Contacts
 
 SAMPLES_PER_CELL = 2
 NORMAL_RADIUS = 1.5  # grid cells
@@ -246,8 +247,6 @@ def zero_crossings(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def sdf_contacts(sdf: SignedDistanceGrid, centers: np.ndarray, axes: np.ndarray, widths: np.ndarray):
     """Contacts of jaws closing from ``centers ± widths/2 · axes`` towards the centres (object frame)."""
-    from modfl.grasp.forceclosure import Contacts
-
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
