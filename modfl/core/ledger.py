@@ -1,4 +1,6 @@
-"""CommLedger: bytes actually moved, per round x phase x direction x module x client (DESIGN §4).
+"""CommLedger: bytes actually moved, per round x phase x direction x module x client.
+
+The accounting rule is in docs/architecture.md, section "The math" (Communication).
 
 Bytes are tensor payload bytes (numel x element size) of what was sent; GB are 10^9 bytes. The ledger is the single
 source of the communication cost that summaries, budgets and plots report.

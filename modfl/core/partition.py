@@ -4,9 +4,10 @@ The partition is what module-wise strategies reason about: module names are user
 indices are 1-based in partition order (the paper's `m35` notation), and every state-dict key must belong to exactly one
 module, so "upload module m" always moves a well-defined set of tensors.
 
-Buffer rule (DESIGN §5): floating-point tensors (parameters and BatchNorm running statistics) travel and are averaged
-with their module; integer tensors (`num_batches_tracked`) never travel: each client keeps its own counter and the server's
-copy is left as is. They are still assigned to a module (coverage is checked for every key) but `travelling_keys` omits them.
+Buffer rule (docs/architecture.md, section "Buffers"): floating-point tensors (parameters and BatchNorm running
+statistics) travel and are averaged with their module; integer tensors (`num_batches_tracked`) never travel: each client
+keeps its own counter and the server's copy is left as is. They are still assigned to a module (coverage is checked for
+every key) but `travelling_keys` omits them.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""ClientUpdate: local training of only the phase's modules (DESIGN §4, §5).
+"""ClientUpdate: local training of only the phase's modules (docs/architecture.md, sections "Local training"
+and "Buffers").
 
 Frozen means frozen: parameters outside the trained set get requires_grad=False (no gradient, and they are not handed
 to the optimizer, so no optimizer state either), and every submodule whose own tensors all lie in frozen modules is put
