@@ -61,7 +61,7 @@ def cli_report(run_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("cli")
     proc = subprocess.run(
         [MODFL, "eval", str(run_dir), "--split", "all", "--top-k", "10", "--save-dump", str(out / "dump"),
-         "--json", str(out / "report.json")],
+         "--json-out", str(out / "report.json")],
         capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr

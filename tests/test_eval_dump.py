@@ -7,6 +7,7 @@ Frame APs: one perfect grasp → 100·H(50)/50; a colliding grasp ranked above a
 """
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -107,7 +108,7 @@ def test_cli_table_and_json(root_and_dump, tmp_path):
     root, dump = root_and_dump
     out = tmp_path / "ap.json"
     result = CliRunner().invoke(
-        app, ["--dump", str(dump), "--root", str(root), "--split", "novel", "--camera", "kinect", "--top-k", "10", "--json", str(out)]
+        app, ["--dump", str(dump), "--root", str(root), "--split", "novel", "--camera", "kinect", "--top-k", "10", "--json-out", str(out)]
     )
     assert result.exit_code == 0, result.output
     assert "novel" in result.output and "top-10" in result.output
@@ -166,13 +167,42 @@ def test_dump_errors(root_and_dump, tmp_path):
         evaluate_dump(bad, root, split="novel")
 
 
-def test_cli_json_dash_prints_only_json_on_stdout(root_and_dump, modfl_bin):
+def test_cli_json_flag_prints_only_json_on_stdout(root_and_dump, modfl_bin, tmp_path):
     import subprocess
 
     root, dump = root_and_dump
+    out = tmp_path / "sub" / "ap.json"
     r = subprocess.run([modfl_bin, "eval", "--dump", str(dump), "--root", str(root), "--split", "novel",
-                        "--top-k", "10", "--json", "-"], capture_output=True, text=True, timeout=300)
+                        "--top-k", "10", "--json", "--json-out", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    data = json.loads(r.stdout)                       # nothing but the report on stdout
+    data = json.loads(r.stdout)                       # nothing but the report on stdout, as `modfl train --json`
     assert data["top_k"] == 10 and data["groups"]["novel"]["frames"] == 1
     assert "novel" in r.stderr                        # the table went to stderr
+    assert json.loads(out.read_text()) == data        # and the same report to the file
+
+
+def test_cli_json_out_is_checked_before_evaluating(root_and_dump, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from modfl.grasp.eval import cli
+
+    root, dump = root_and_dump
+    monkeypatch.setattr(cli, "run_dump_eval", lambda *a, **k: pytest.fail("evaluated before checking --json-out"))
+    args = ["--dump", str(dump), "--root", str(root)]
+    r = CliRunner().invoke(cli.app, [*args, "--json-out", str(tmp_path)])
+    assert isinstance(r.exception, UserError) and "is a directory" in str(r.exception)
+    (tmp_path / "file").write_text("")
+    r = CliRunner().invoke(cli.app, [*args, "--json-out", str(tmp_path / "file" / "ap.json")])
+    assert isinstance(r.exception, UserError) and "is not a directory" in str(r.exception)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if not os.access(locked, os.W_OK):  # root ignores permissions; the check is then moot
+            r = CliRunner().invoke(cli.app, [*args, "--json-out", str(locked / "ap.json")])
+            assert isinstance(r.exception, UserError) and "not writable" in str(r.exception)
+    finally:
+        locked.chmod(0o700)
+    # the old spelling `--json -` gets a one-line hint instead of "CHECKPOINT and --dump"
+    r = CliRunner().invoke(cli.app, [*args, "--json", "-"])
+    assert isinstance(r.exception, UserError) and "--json-out FILE" in str(r.exception)

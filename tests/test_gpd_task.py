@@ -84,7 +84,7 @@ def test_train_default_model_writes_ap_metrics_and_client_scenes(root, tmp_path,
     held = [s for v in data["client_scenes"].values() for s in v]
     assert len(held) == len(set(held)) == 2
     # `modfl eval` of the saved model reproduces the training's final evaluation exactly (same clouds, same points)
-    r = subprocess.run([modfl_bin, "eval", str(run), "--split", "all", "--json", "-"], capture_output=True, text=True,
+    r = subprocess.run([modfl_bin, "eval", str(run), "--split", "all", "--json"], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     groups = json.loads(r.stdout)["groups"]

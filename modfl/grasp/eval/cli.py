@@ -7,6 +7,8 @@ function for direct use (``typer.testing.CliRunner().invoke(app, [...])``).
 from __future__ import annotations
 
 import json
+import os
+import sys
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -59,22 +61,35 @@ def report_caption(report: dict) -> str:
     )
 
 
-def _emit(report: dict, json_out: Optional[Path], quiet: bool) -> dict:
+def check_writable(path: Path) -> Path:
+    """Refuse an output path that cannot be written, before minutes of evaluation are spent (one-line UserError)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"--json-out {path}: is a directory; pass a file name such as {path / 'report.json'}")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent  # the folders in between are created on writing
+    if not parent.is_dir():
+        raise UserError(f"--json-out {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"--json-out {path}: {parent} is not writable; choose another place for the report")
+    return path
+
+
+def _emit(report: dict, as_json: bool, json_out: Optional[Path], quiet: bool) -> dict:
     from rich.console import Console
     from rich.markup import escape
 
-    to_stdout = json_out is not None and str(json_out) == "-"
-    # with `--json -` stdout carries only the JSON (as `modfl train --json`), so the table goes to stderr
-    console = Console(quiet=quiet, stderr=to_stdout)
+    # with --json stdout carries only the JSON (as for `modfl train --json`), so the table goes to stderr
+    console = Console(quiet=quiet, stderr=as_json)
     console.print(report_table(report))
     console.print(escape(report_caption(report)), soft_wrap=True, highlight=False)
-    if to_stdout:
-        print(json.dumps(report, indent=2))
-    elif json_out is not None:
-        from modfl.core.rundir import atomic_write_text
+    if json_out is not None:
+        from modfl.core.atomic import atomic_write_text
 
-        json_out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(json_out, json.dumps(report, indent=2) + "\n")
+    if as_json:
+        sys.stdout.write(json.dumps(report, indent=2) + "\n")
     return report
 
 
@@ -88,8 +103,8 @@ def _progress(console):
 
 
 def run_dump_eval(dump: Path, root: Path, split: str, camera: str, top_k: int, table: str, json_out: Optional[Path],
-                  quiet: bool, contacts: str = "sdf") -> dict:
-    """Score a graspnetAPI dump folder, print the table, write the JSON report."""
+                  quiet: bool, contacts: str = "sdf", as_json: bool = False) -> dict:
+    """Score a graspnetAPI dump folder, print the table, write the JSON report (stdout with `as_json`)."""
     from rich.console import Console
 
     from modfl.grasp.eval.dump import evaluate_dump
@@ -97,12 +112,12 @@ def run_dump_eval(dump: Path, root: Path, split: str, camera: str, top_k: int, t
     status, on_frame = _progress(Console(stderr=True, quiet=quiet))
     with status:
         report = evaluate_dump(dump, root, split, camera, top_k, table, on_frame=on_frame, contacts=contacts).to_dict()
-    return _emit(report, json_out, quiet)
+    return _emit(report, as_json, json_out, quiet)
 
 
 def run_checkpoint_eval(checkpoint: Path, split: str, root: Optional[Path], top_k: int, save_dump: Optional[Path],
                         camera: Optional[str], table: str, contacts: str, batch_size: int, device: str,
-                        max_frames: int, json_out: Optional[Path], quiet: bool) -> dict:
+                        max_frames: int, json_out: Optional[Path], quiet: bool, as_json: bool = False) -> dict:
     """Predict with a run's model on the split's frames, score them, print the table, write the JSON report."""
     from rich.console import Console
 
@@ -112,7 +127,7 @@ def run_checkpoint_eval(checkpoint: Path, split: str, root: Optional[Path], top_
     with status:
         report = evaluate_checkpoint(checkpoint, split, root, top_k, save_dump, camera, table, contacts, batch_size,
                                      device, max_frames, on_frame).to_dict()
-    return _emit(report, json_out, quiet)
+    return _emit(report, as_json, json_out, quiet)
 
 
 def command(
@@ -129,26 +144,32 @@ def command(
     batch_size: int = typer.Option(2, "--batch-size", help="with CHECKPOINT: clouds per forward pass"),
     device: str = typer.Option("cpu", "--device", help="with CHECKPOINT: torch device"),
     max_frames: int = typer.Option(0, "--max-frames", help="with CHECKPOINT: score only the first N frames of the split (0: all)"),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="write the full report (per scene, per group, AP per μ) as JSON to this file; '-' prints it on stdout"),
-    quiet: bool = typer.Option(False, "--quiet", help="no table on stdout"),
+    as_json: bool = typer.Option(False, "--json", help="print the full report (per scene, per group, AP per μ) as JSON on stdout; the table goes to stderr"),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="also write the full JSON report to this file (checked for writability before evaluating)"),
+    quiet: bool = typer.Option(False, "--quiet", help="no table"),
 ) -> None:
     """GraspNet AP (percent) of a trained model (CHECKPOINT) or of a graspnetAPI dump (--dump DUMP --root ROOT)."""
     if top_k < 1:
         raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
+    if checkpoint is not None and str(checkpoint) == "-":
+        raise UserError("`--json` is a flag and prints the report on stdout; drop the '-' (use --json-out FILE for a file)")
     cam = camera.value if camera is not None else None
     if checkpoint is not None and dump is not None:
         raise UserError("give either CHECKPOINT (score a trained model) or --dump DUMP (score saved grasps), not both")
     if checkpoint is None and dump is None:
         raise UserError("nothing to score: pass CHECKPOINT (a run directory) or --dump DUMP --root ROOT")
+    if json_out is not None:
+        check_writable(json_out)
     if dump is not None:
         if root is None:
             raise UserError("--dump needs --root ROOT, the GraspNet-format root the grasps were predicted on")
         if save_dump is not None:
             raise UserError("--save-dump writes a model's predictions; it goes with CHECKPOINT, not --dump")
-        run_dump_eval(dump, root, split.value, cam or layout.DEFAULT_CAMERA, top_k, table.value, json_out, quiet, contacts.value)
+        run_dump_eval(dump, root, split.value, cam or layout.DEFAULT_CAMERA, top_k, table.value, json_out, quiet,
+                      contacts.value, as_json)
         return
     run_checkpoint_eval(checkpoint, split.value, root, top_k, save_dump, cam, table.value, contacts.value,
-                        batch_size, device, max_frames, json_out, quiet)
+                        batch_size, device, max_frames, json_out, quiet, as_json)
 
 
 app.command(name="eval")(command)
