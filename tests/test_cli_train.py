@@ -14,6 +14,7 @@ def run(modfl_bin, *args, env=None, timeout=300):
     return subprocess.run([modfl_bin, *args], capture_output=True, text=True, timeout=timeout, env=e)
 
 
+@pytest.mark.slow
 def test_train_toy_adaptive_writes_run_dir(modfl_bin, tmp_path):
     r = run(modfl_bin, "train", "--model", "toy", "--strategy", "adaptive", "--zeta", "2", "--rounds", "3",
             "--out", str(tmp_path), "--json")
@@ -35,6 +36,7 @@ def test_train_toy_adaptive_writes_run_dir(modfl_bin, tmp_path):
     assert all((a[k] == b[k]).all() for k in a), "same config and seed must reproduce the same model"
 
 
+@pytest.mark.slow
 def test_kill_and_resume_is_bitwise_identical(modfl_bin, tmp_path):
     args = ["train", "--model", "toy", "--strategy", "adaptive", "--zeta", "2", "--rounds", "6", "--clients", "6",
             "--samples-per-client", "400", "--seed", "7", "--eval-every", "0"]
@@ -94,6 +96,7 @@ def test_bad_input_one_line_exit_2(modfl_bin, tmp_path, args, msg):
     assert not list(tmp_path.glob("*")), "a failed start must not leave a run directory"
 
 
+@pytest.mark.slow
 def test_config_file_errors(modfl_bin, tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text('[run]\nrounds = 2\nroundz = 3\n[model]\nname = "toy"\n')
@@ -109,6 +112,7 @@ def test_config_file_errors(modfl_bin, tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_model_or_strategy(modfl_bin, tmp_path):
     r = run(modfl_bin, "train", "--model", "toy", "--strategy", "fedavg", "--rounds", "1", "--clients", "2",
             "--out", str(tmp_path), "--json")
@@ -128,6 +132,7 @@ def test_resume_refuses_other_model_or_strategy(modfl_bin, tmp_path):
     assert json.loads(r.stdout)["rounds_completed"] == 2
 
 
+@pytest.mark.slow
 def test_help_lists_plugin_options(modfl_bin):
     r = run(modfl_bin, "train", "--strategy", "adaptive", "--model", "toy", "--help")
     assert r.returncode == 0
@@ -138,6 +143,7 @@ def test_help_lists_plugin_options(modfl_bin):
     assert "--phi" in r.stdout and "--synth-preset" in r.stdout and "--label-distance" in r.stdout
 
 
+@pytest.mark.slow
 def test_models_cost_plugins_commands(modfl_bin):
     r = run(modfl_bin, "models", "toy", "--json")
     assert r.returncode == 0

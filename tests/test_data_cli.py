@@ -11,6 +11,7 @@ from modfl.grasp.data_cli import app  # noqa: E402
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_synth_then_check_then_rerun_is_a_noop(tmp_path):
     out = tmp_path / "root"
     args = ["synth", "--out", str(out), "--scenes", "1", "--views", "1", "--seed", "3", "--preset", "ci",

@@ -26,6 +26,7 @@ def _tree_bytes(root):
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_same_seed_gives_byte_identical_files_with_two_processes(root, tmp_path):
     other = generate_root(tmp_path / "again", preset_params("ci"), procs=2, progress=False)
     a, b = _tree_bytes(root), _tree_bytes(other)
@@ -34,6 +35,7 @@ def test_same_seed_gives_byte_identical_files_with_two_processes(root, tmp_path)
     assert diff == []
 
 
+@pytest.mark.slow
 def test_another_seed_gives_other_scenes(tmp_path):
     p0 = preset_params("ci", **TINY)
     p1 = preset_params("ci", **TINY, seed=1)
@@ -53,6 +55,7 @@ def test_prepare_is_cached_and_manifest_lists_digests(root, tmp_path_factory):
     assert m["params"]["label_points"] == 16 and m["key"] == preset_params("ci").key()
 
 
+@pytest.mark.slow
 def test_incomplete_root_is_regenerated(tmp_path):
     cache = tmp_path / "cache"
     r = prepare_synthetic(cache, "ci", procs=1, progress=False, **TINY)

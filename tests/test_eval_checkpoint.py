@@ -68,6 +68,7 @@ def cli_report(run_dir, tmp_path_factory):
     return proc.stdout, json.loads((out / "report.json").read_text()), out / "dump"
 
 
+@pytest.mark.slow
 def test_checkpoint_report_states_what_was_scored(cli_report, run_dir):
     stdout, report, _ = cli_report
     assert report["top_k"] == 10 and report["contacts"] == "sdf"
@@ -80,6 +81,7 @@ def test_checkpoint_report_states_what_was_scored(cli_report, run_dir):
     assert "top-10" in stdout and "scored 3 scenes, 6 frames; top-10 grasps per frame" in stdout and "overall" in stdout
 
 
+@pytest.mark.slow
 def test_saved_dump_is_graspnet_layout_and_rescores_identically(cli_report, root):
     _, report, dump = cli_report
     files = sorted(dump.glob("scene_*/kinect/*.npy"))

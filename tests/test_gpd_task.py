@@ -62,6 +62,7 @@ def test_eval_frames_limits_the_frames_scored(root):
     assert out["frames"] == 1.0
 
 
+@pytest.mark.slow
 def test_train_default_model_writes_ap_metrics_and_client_scenes(root, tmp_path, modfl_bin):
     r = subprocess.run([modfl_bin, "train", "--strategy", "adaptive", "--zeta", "2", "--clients", "2",
                         "--rounds", "1", "--data-root", str(root), "--out", str(tmp_path),

@@ -47,6 +47,7 @@ def modfl(*args, path=None, env=None):
                           env=e, cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_broken_plugins_are_listed_with_their_errors(broken_path):
     r = modfl("plugins", "--json", path=broken_path)
     assert r.returncode == 0, r.stderr
@@ -69,6 +70,7 @@ def test_broken_plugins_are_listed_with_their_errors(broken_path):
     assert off.returncode == 0 and "brokenplug" not in off.stdout
 
 
+@pytest.mark.slow
 def test_other_commands_work_and_the_broken_one_fails_in_one_line(broken_path, tmp_path):
     ok = modfl("train", "--strategy", "fedavg", "--model", "toy", "--clients", "2", "--rounds", "1",
                "--samples-per-client", "8", "--eval-every", "0", "--out", str(tmp_path / "runs"), "--json",

@@ -71,6 +71,7 @@ def test_installed_editable_from_this_checkout_with_its_entry_points(installed, 
     assert discovered == {(g, n) for g, n, _ in eps}
 
 
+@pytest.mark.slow
 def test_modfl_plugins_lists_them_and_the_switch_hides_them(installed):
     r = modfl("plugins", "--json")
     assert r.returncode == 0, r.stderr
@@ -110,6 +111,7 @@ def _ledger_total(run_dir: Path) -> int:
     return sum(int(r.rsplit(",", 1)[1]) for r in rows)
 
 
+@pytest.mark.slow
 def test_train_third_party_strategy_on_third_party_model(installed, tmp_path):
     summary, run_dir, lines = _train(tmp_path, "--strategy", "normselect", "--zeta", "2", "--score", "relative",
                                      "--model", "visuomotor", *TINY_REACH)
@@ -128,6 +130,7 @@ def test_train_third_party_strategy_on_third_party_model(installed, tmp_path):
     assert row["bytes_low"] <= summary["bytes_total"] <= row["bytes_high"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", [("adaptive", "--zeta", "2"), ("static", "--modules", "45")])
 def test_module_wise_builtins_train_the_plugin_model_unchanged(installed, tmp_path, strategy):
     summary, run_dir, lines = _train(tmp_path, "--strategy", *strategy, "--model", "visuomotor", *TINY_REACH)

@@ -5,6 +5,7 @@ import os
 import re
 import subprocess
 
+import pytest
 from rich.console import Console
 
 from modfl.reporting.progress import RunDisplay, summary_table
@@ -18,6 +19,7 @@ def _gpd_eval(r, scale):
     return line
 
 
+@pytest.mark.slow
 def test_toy_run_prints_one_line_per_round_and_a_split_table(modfl_bin, tmp_path):
     # a narrow terminal: rich must not wrap a round's line into several
     env = dict(os.environ, COLUMNS="80")
