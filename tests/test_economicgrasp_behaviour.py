@@ -194,6 +194,7 @@ def test_scene_without_objects_trains():
     assert torch.isfinite(loss) and metrics["valid_seed_frac"] == 0.0
 
 
+@pytest.mark.slow
 def test_few_adam_steps_overfit_one_batch():
     sample = synthetic_sample(2048, seed=5)
     batch = collate([sample])
