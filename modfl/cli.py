@@ -108,6 +108,7 @@ def train(
         cfg = resolve_config(flags, extra, config)
         asm, run_dir = start_run(cfg, hooks=display.hooks())
     fed = asm.federation
+    display.metric, display.modules = asm.task.primary_metric, tuple(asm.partition.names)
     with display.live(total_rounds=fed.rounds, start_round=fed.state.next_round, clients=len(fed.client_ids)):
         fed.run()
     # the same ending as modfl.train(): final model and ledger, summary.json, plots

@@ -15,14 +15,11 @@ from modfl.core.transport import ClientRunner, PhaseWork, Reply, Transport
 
 
 class MemoryTransport(Transport):
-    def __init__(self, runners: Sequence[ClientRunner], on_client=None):
+    def __init__(self, runners: Sequence[ClientRunner]):
         self.runners = {r.client_id: r for r in runners}
-        self.on_client = on_client     # progress callback(client_id)
 
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
         for cid in sorted(work.clients):
-            if self.on_client:
-                self.on_client(cid)
             yield self.runners[cid].work(work)
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
