@@ -57,11 +57,12 @@ def test_streaming_similarity_equals_definition():
         assert torch.allclose(res.update[k], want, atol=1e-6)
 
 
-def test_zero_global_update_gives_zero_similarity():
+def test_zero_global_update_gives_undefined_similarity():
+    # the clients' updates cancel: G_m = 0, the cosine is undefined (docs/architecture.md: S_m is None, ranked last)
     acc = acc_for({"m": ["w"]}, {"w": (2,)})
     acc.add(0, 1, {"w": torch.tensor([1.0, 0.0])})
     acc.add(1, 1, {"w": torch.tensor([-1.0, 0.0])})
-    assert acc.finalize().similarity["m"] == 0.0
+    assert acc.finalize().similarity["m"] is None
 
 
 def test_buffers_do_not_grow_with_clients_and_updates_are_not_retained():

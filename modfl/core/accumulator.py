@@ -9,28 +9,47 @@ At the end the global update is G_m = A_m / sum_c a_c, and the paper's similarit
 
     S_m = (1/n) sum_c cos(G_m, dw_{c,m}) = (G_m . U_m) / (n ||G_m||)
 
-needs no second pass over the clients. When ||G_m|| = 0 the cosine is undefined; S_m is reported as 0.0 then (the
-module did not move on aggregate, the least "slow-converging" signal there is). n counts every participant, including
-those whose update for m is exactly zero.
+needs no second pass over the clients. n counts every participant, including those whose update for m is exactly zero
+(their cosine is taken as 0).
+
+Which tensors count for S_m: `similarity_keys` (default: all). The federation passes the model's parameters, so S_m
+measures what gradient descent moved; floating-point buffers (BatchNorm running statistics) travel, are averaged and
+counted as bytes, but their changes are large and nearly the same on every client and would swamp the signal
+(docs/architecture.md, "The math").
+
+When ||G_m|| = 0 (or the module has no tensor that counts) the cosine is undefined and S_m is None: the module did not
+move on aggregate, so it is not slow-converging, and selections rank it after every module with a defined S_m
+(`modfl.strategies.adaptive.top_zeta`).
+
+Precision: A and U are float32 (model-sized); every norm and dot product is reduced to float64 accuracy by
+`modfl.core.numerics` (float32 row partials summed in float64), because a float32 norm over a million elements is off
+by ~1e-4 relative.
 
 Updates must be added in ascending client-id order: floating-point sums are not associative, so a fixed order is what
 makes the result bitwise independent of arrival order. The accumulator enforces it.
 
-Besides, per key it keeps two scalars, sum_c a_c ||dw_{c,k}||^2 and sum_c ||dw_{c,k}||^2, so strategies such as FedLAMA
-can derive the weighted spread of the clients around the mean (sum_c p_c ||w_c - w_bar||^2 = sum_c p_c ||dw_c||^2 - ||G||^2)
-without holding the updates.
+Besides, per key it keeps two scalars, sum_c a_c ||dw_{c,k}||^2 and sum_c ||dw_{c,k}||^2 (float64, from float64-accurate
+norms), so strategies such as FedLAMA can derive the weighted spread of the clients around the mean
+(sum_c p_c ||w_c - w_bar||^2 = sum_c p_c ||dw_c||^2 - ||G||^2) without holding the updates. The subtraction cancels when
+the spread is small, so both terms must be accurate well below the relative spread: with float64-accurate squared norms
+(~5e-8) and ||G||^2 from the float32 mean (its rounding errors are independent per element, ~1e-10 relative on a
+1 M-element tensor), the spread is good to ~1e-5 relative at a relative spread of 1e-4, where float32 norms gave 26 %.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
 import torch
 
+from modfl.core.numerics import SqNorms, dot_sum64
 from modfl.errors import UserError
 
+
+#: the largest squared norm accepted: float32 sums of squares (and the float32 accumulators) must not overflow
+_SQ_MAX = float(torch.finfo(torch.float32).max)
 
 #: updates folded into the sums per pass, and the slice length of that pass (256 KiB of float32 per update)
 BLOCK = 8
@@ -44,7 +63,7 @@ class UpdateRejected(UserError):
 @dataclass
 class AggregateResult:
     update: dict[str, torch.Tensor]           # G per key (the weighted mean update)
-    similarity: dict[str, float]              # S_m per module (only when requested)
+    similarity: dict[str, float | None]       # S_m per module (only when requested); None = undefined (||G_m|| = 0)
     participants: tuple[int, ...]
     weights: dict[int, float]                 # normalised k_c
     key_sq_norm_weighted: dict[str, float] = field(default_factory=dict)   # sum_c k_c ||dw_{c,k}||^2 (normalised k_c)
@@ -55,20 +74,32 @@ class UpdateAccumulator:
     """Accumulates client updates for a fixed set of keys grouped into modules.
 
     `modules` maps module name -> ordered keys; `template` gives each key's shape and dtype (the global model's tensors).
+    `similarity_keys`: the keys that count for S_m (None = every key); all keys are averaged either way.
     """
 
     def __init__(self, modules: Mapping[str, Sequence[str]], template: Mapping[str, torch.Tensor],
-                 similarity: bool = True, weighting: str = "samples", acc_dtype: torch.dtype = torch.float32):
+                 similarity: bool = True, weighting: str = "samples", acc_dtype: torch.dtype = torch.float32,
+                 similarity_keys: Collection[str] | None = None):
         if weighting not in ("samples", "uniform"):
             raise ValueError(f"weighting must be 'samples' or 'uniform', not {weighting!r}")
         self.modules = {m: list(ks) for m, ks in modules.items() if ks}
         self.keys = [k for ks in self.modules.values() for k in ks]
         self.similarity = similarity
         self.weighting = weighting
+        counted = set(self.keys) if similarity_keys is None else set(similarity_keys)
+        # per module, the keys S_m is taken over (in module order); U is kept for these only
+        self.sim_modules = {m: [k for k in ks if k in counted] for m, ks in self.modules.items()}
+        self._sim_keys = {k for ks in self.sim_modules.values() for k in ks}
         self._shape = {k: tuple(template[k].shape) for k in self.keys}
         self._dtype = {k: template[k].dtype for k in self.keys}
         self._acc = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys}
-        self._unit = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys} if similarity else {}
+        self._norms = SqNorms([math.prod(self._shape[k]) for k in self.keys])     # float64-accurate, planned once
+        # keys that fit one slice are folded with one foreach call per update and module (models have hundreds of
+        # small tensors: biases, norms, small convs); larger keys are walked slice by slice
+        self._small = {m: [k for k in ks if math.prod(self._shape[k]) <= CHUNK] for m, ks in self.modules.items()}
+        self._large = {m: [k for k in ks if math.prod(self._shape[k]) > CHUNK] for m, ks in self.modules.items()}
+        self._unit = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys
+                      if k in self._sim_keys} if similarity else {}
         self._sqw = {k: 0.0 for k in self.keys}
         self._sq = {k: 0.0 for k in self.keys}
         self._weights: dict[int, float] = {}
@@ -100,20 +131,18 @@ class UpdateAccumulator:
             raise RuntimeError(f"updates must arrive in ascending client id order (got {client_id} after {self._last_id})")
         self._check(client_id, num_samples, update)
         a = float(num_samples) if self.weighting == "samples" else 1.0
-        # one pass per tensor gives its norm, which doubles as the finiteness check (a NaN/Inf anywhere, or a
-        # magnitude so large that the squares overflow, makes the norm non-finite); it runs before anything is
-        # accumulated, so a rejected update leaves the sums untouched
-        norms = torch.stack(torch._foreach_norm([update[k] for k in self.keys])).tolist() if self.keys else []
-        sq: dict[str, float] = {}
-        for k, nk in zip(self.keys, norms):
-            if not math.isfinite(nk):
+        # one pass per tensor gives its squared norm, which doubles as the finiteness check (a NaN/Inf anywhere, or a
+        # magnitude so large that the squares overflow float32, makes it non-finite or too large); it runs before
+        # anything is accumulated, so a rejected update leaves the sums untouched
+        sq = dict(zip(self.keys, self._norms([update[k] for k in self.keys])))
+        for k in self.keys:
+            if not sq[k] <= _SQ_MAX:
                 raise UpdateRejected(f"client {client_id}: tensor {k} contains NaN/Inf or values too large to average")
-            sq[k] = nk * nk
+        for k in self.keys:
+            self._sqw[k] += a * sq[k]
+            self._sq[k] += sq[k]
         inv = {}
-        for mod, ks in self.modules.items():
-            for k in ks:
-                self._sqw[k] += a * sq[k]
-                self._sq[k] += sq[k]
+        for mod, ks in self.sim_modules.items():
             norm = math.sqrt(sum(sq[k] for k in ks))
             inv[mod] = 1.0 / norm if norm > 0 else 0.0
         self._pending.append((a, inv, update))
@@ -130,15 +159,25 @@ class UpdateAccumulator:
         per client, and each update is read from memory once: traffic per client drops from ~7 to ~2 + 4/BLOCK model
         sizes (the norm pass, the update read, A and U amortised). Clients are still added in client-id order, so the
         result is deterministic and, per element, the same sequence of float additions as the one-by-one form.
+        Keys no larger than one slice are already cache-sized: they go through foreach calls (one per update and
+        module for A, one for U), which saves the Python loop over hundreds of small tensors.
         """
         if not self._pending:
             return
-        for mod, ks in self.modules.items():
-            coefs = [(a, inv[mod] if self.similarity else 0.0, u) for a, inv, u in self._pending]
-            for k in ks:
+        for mod in self.modules:
+            small = self._small[mod]
+            if small:
+                accs = [self._acc[k] for k in small]
+                small_u = [k for k in small if k in self._unit]
+                units = [self._unit[k] for k in small_u]
+                for a, inv, u in self._pending:
+                    torch._foreach_add_(accs, [u[k] for k in small], alpha=a)
+                    if units and inv[mod]:
+                        torch._foreach_add_(units, [u[k] for k in small_u], alpha=inv[mod])
+            for k in self._large[mod]:
                 acc = self._acc[k].view(-1)
-                unit = self._unit[k].view(-1) if self.similarity else None
-                flat = [(a, s, u[k].reshape(-1)) for a, s, u in coefs]
+                unit = self._unit[k].view(-1) if k in self._unit else None
+                flat = [(a, inv[mod] if unit is not None else 0.0, u[k].reshape(-1)) for a, inv, u in self._pending]
                 n = acc.numel()
                 for i in range(0, n, CHUNK):
                     j = min(n, i + CHUNK)
@@ -177,12 +216,14 @@ class UpdateAccumulator:
         for k, a in self._acc.items():
             a.div_(total)                      # in place: A_m becomes G_m, no extra buffer
             update[k] = a if a.dtype == self._dtype[k] else a.to(self._dtype[k])
-        sim: dict[str, float] = {}
+        sim: dict[str, float | None] = {}
         if self.similarity:
-            for mod, ks in self.modules.items():
-                dot = sum(_dot64(self._acc[k], self._unit[k]) for k in ks)
-                gnorm = math.sqrt(sum(_dot64(self._acc[k], self._acc[k]) for k in ks))
-                sim[mod] = dot / (n * gnorm) if gnorm > 0 else 0.0
+            gsq = dict(zip(self.keys, self._norms([self._acc[k] for k in self.keys])))
+            for mod, ks in self.sim_modules.items():
+                g2 = sum(gsq[k] for k in ks)
+                dot = dot_sum64([self._acc[k] for k in ks], [self._unit[k] for k in ks])
+                # ||G_m|| = 0: no direction to be similar to; None ranks last (module docstring)
+                sim[mod] = dot / (n * math.sqrt(g2)) if g2 > 0 else None
             self._unit = {}                    # release the second buffer as soon as S_m is known
         weights = {c: w / total for c, w in self._weights.items()}
         return AggregateResult(
@@ -192,19 +233,17 @@ class UpdateAccumulator:
         )
 
 
-def _dot64(a: torch.Tensor, b: torch.Tensor) -> float:
-    """a . b as a Python float (BLAS dot over the flat tensors; the sums across tensors are taken in float64)."""
-    return float(torch.dot(a.reshape(-1), b.reshape(-1)))
-
-
 def similarity_by_definition(updates: Sequence[Mapping[str, torch.Tensor]], weights: Sequence[float],
-                             modules: Mapping[str, Sequence[str]]) -> dict[str, float]:
-    """The paper's S_m computed literally (holds all updates; for tests and as the reference)."""
+                             modules: Mapping[str, Sequence[str]]) -> dict[str, float | None]:
+    """The paper's S_m computed literally in float64 (holds all updates; for tests); None where ||G_m|| = 0."""
     total = float(sum(weights))
     out = {}
     for mod, ks in modules.items():
         flat = [torch.cat([u[k].reshape(-1).double() for k in ks]) for u in updates]
         g = sum((w / total) * f for w, f in zip(weights, flat))
+        if float(g.norm()) == 0.0:
+            out[mod] = None
+            continue
         cs = []
         for f in flat:
             denom = float(g.norm() * f.norm())

@@ -68,6 +68,9 @@ class Federation:
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
         partition.validate(global_state.keys())
         self.key_module = {k: partition.module_of(k) for k, v in global_state.items() if is_travelling(v)}
+        # S_m measures what training moved: the parameters; buffers travel and count as bytes, but not for S_m
+        # unless a phase asks (docs/architecture.md, "The math")
+        self.param_keys = frozenset(n for n, _ in model.named_parameters(remove_duplicate=False))
         key_bytes = {k: global_state[k].numel() * global_state[k].element_size() for k in self.key_module}
         module_bytes = {m: 0 for m in partition.names}
         for k, b in key_bytes.items():
@@ -192,7 +195,8 @@ class Federation:
             groups: dict[str, list[str]] = {}
             for k in up_keys:
                 groups.setdefault(self.key_module[k], []).append(k)
-            acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting)
+            acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
+                                    similarity_keys=None if phase.similarity_buffers else self.param_keys)
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []

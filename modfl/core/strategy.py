@@ -35,7 +35,8 @@ class Phase:
     download: tuple[str, ...] = ()
     local_epochs: int = 1
     clients: tuple[int, ...] | None = None      # None = every client
-    similarity: bool = False                    # compute S_m over the uploaded modules
+    similarity: bool = False                    # compute S_m over the uploaded modules (their trainable parameters)
+    similarity_buffers: bool = False            # S_m also covers the floating-point buffers (BatchNorm statistics)
     broadcast_after: tuple[str, ...] = ()
     apply: bool = True                          # add the aggregated update to the global model
     weighting: str = "samples"                  # "samples" (k_c = |D_c|/sum) or "uniform"
@@ -55,7 +56,7 @@ class PhaseResult:
     phase: Phase
     participants: tuple[int, ...]
     weights: dict[int, float]                       # normalised k_c over participants
-    similarity: dict[str, float]                    # S_m (empty if not requested)
+    similarity: dict[str, float | None]             # S_m (empty if not requested); None = undefined (||G_m|| = 0)
     update: Mapping[str, Any]                       # aggregated update per key (torch tensors)
     key_sq_norm_weighted: dict[str, float] = field(default_factory=dict)
     key_sq_norm_mean: dict[str, float] = field(default_factory=dict)

@@ -21,7 +21,9 @@ def write_plots(run_dir: Path, lines: list[dict], ledger: CommLedger, modules: S
     if sims:
         fig, ax = plt.subplots(figsize=(6, 4))
         for m in modules:
-            pts = [(ln["round"], ln["similarity"][m]) for ln in sims if m in ln["similarity"]]
+            # an undefined S_m (None: the module did not move) leaves a gap in its line
+            pts = [(ln["round"], ln["similarity"][m] if ln["similarity"][m] is not None else float("nan"))
+                   for ln in sims if m in ln["similarity"]]
             if pts:
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
         ax.set_xlabel("round")

@@ -49,7 +49,8 @@ class RunDisplay:
     def _phase_end(self, line):
         if self.progress:
             sim = line.get("similarity") or {}
-            simtxt = " ".join(f"{k}={v:.3f}" for k, v in sim.items())
+            # None: the module's aggregate update is zero, so S_m is undefined
+            simtxt = " ".join(f"{k}={'undef' if v is None else format(v, '.3f')}" for k, v in sim.items())
             loss = line.get("loss")
             self.progress.console.print(
                 f"round {line['round']} {line['phase']:<8} loss {loss if loss is None else round(loss, 4)}  "

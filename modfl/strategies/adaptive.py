@@ -1,12 +1,16 @@
 """adaptive: the paper's method. Each round, phase 2 trains the zeta modules with the highest S_m^r from phase 1.
 
 Ties are broken by module order (the earlier module wins), so the selection is deterministic. `a2`, `a3` = zeta 2, 3.
+S_m is taken over the trainable parameters (`--similarity-buffers` adds the floating-point buffers); a module whose
+S_m is undefined (None: its aggregate update is zero, it did not move) ranks after every module with a defined S_m,
+negative ones included (docs/architecture.md, "The math").
 The cost cannot be known exactly in advance (M~ changes per round); `estimate_cost` bounds it by the smallest and the
 largest zeta-subset.
 """
 
 from __future__ import annotations
 
+import math
 from itertools import combinations
 from typing import Mapping
 
@@ -17,16 +21,26 @@ from modfl.errors import ConfigError
 from modfl.strategies.twophase import TwoPhase, two_phase_cost
 
 
-def top_zeta(similarity: Mapping[str, float], order: tuple[str, ...], zeta: int) -> tuple[str, ...]:
-    """The zeta modules with the highest similarity; ties go to the earlier module; result in partition order."""
-    ranked = sorted(order, key=lambda m: (-similarity[m], order.index(m)))
+def top_zeta(similarity: Mapping[str, float | None], order: tuple[str, ...], zeta: int) -> tuple[str, ...]:
+    """The zeta modules with the highest similarity; ties go to the earlier module; result in partition order.
+
+    An undefined S_m (None, or NaN from a third-party source) ranks after every defined value: a module that did not
+    move is not slow-converging. Undefined modules are still chosen, in module order, when fewer than zeta are defined.
+    """
+    def key(m: str):
+        s = similarity[m]
+        defined = s is not None and not math.isnan(s)
+        return (0, -s, order.index(m)) if defined else (1, 0.0, order.index(m))
+
+    ranked = sorted(order, key=key)
     chosen = set(ranked[:zeta])
     return tuple(m for m in order if m in chosen)
 
 
 class Adaptive(TwoPhase):
-    def __init__(self, zeta: int = 2, tau1: int | None = None, tau2: int | None = None):
-        super().__init__(tau1=tau1, tau2=tau2, zeta=zeta)
+    def __init__(self, zeta: int = 2, tau1: int | None = None, tau2: int | None = None,
+                 similarity_buffers: bool = False):
+        super().__init__(tau1=tau1, tau2=tau2, similarity_buffers=similarity_buffers, zeta=zeta)
         self.zeta = zeta
 
     def setup(self, ctx: StrategyContext) -> None:
@@ -57,5 +71,8 @@ PLUGIN = StrategySpec(
         Param("zeta", int, 2, "number of slow-converging modules trained in phase 2"),
         Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
         Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
+        Param("similarity_buffers", bool, False,
+              "let S_m cover the floating-point buffers (BatchNorm running statistics) too, not only the trainable "
+              "parameters"),
     ),
 )

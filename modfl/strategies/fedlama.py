@@ -36,6 +36,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from modfl.core.numerics import sq_norms64
 from modfl.core.params import Param
 from modfl.core.plugins import StrategySpec
 from modfl.core.seeding import derive_seed
@@ -55,8 +56,12 @@ def layer_discrepancy(spread: float, steps: float, dim: int) -> tuple[float, flo
 
 
 def spread_from_moments(mean_sq_norm: float, mean_update: Sequence[torch.Tensor]) -> float:
-    """sum_c p_c ||dw_c - G||^2 from sum_c p_c ||dw_c||^2 and G = sum_c p_c dw_c; clamped at 0 against rounding."""
-    g2 = sum(float(torch.linalg.vector_norm(t, dtype=torch.float64)) ** 2 for t in mean_update)
+    """sum_c p_c ||dw_c - G||^2 from sum_c p_c ||dw_c||^2 and G = sum_c p_c dw_c; clamped at 0 against rounding.
+
+    The difference cancels when the clients agree closely, so both terms are float64-accurate: the accumulator's
+    sum_c p_c ||dw_c||^2 and ||G||^2 here (`sq_norms64`; docs/fedlama.md, "Precision of the spread").
+    """
+    g2 = sum(sq_norms64(list(mean_update)))
     return max(0.0, mean_sq_norm - g2)
 
 

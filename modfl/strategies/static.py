@@ -15,8 +15,9 @@ from modfl.strategies.twophase import TwoPhase, two_phase_cost
 
 
 class StaticModules(TwoPhase):
-    def __init__(self, modules: str | None = None, tau1: int | None = None, tau2: int | None = None):
-        super().__init__(tau1=tau1, tau2=tau2, modules=modules)
+    def __init__(self, modules: str | None = None, tau1: int | None = None, tau2: int | None = None,
+                 similarity_buffers: bool = False):
+        super().__init__(tau1=tau1, tau2=tau2, similarity_buffers=similarity_buffers, modules=modules)
         if modules is None:
             raise ConfigError("strategy static needs --modules: 1-based indices or names from `modfl models MODEL` (e.g. --modules 35)")
         self.modules_spec = modules
@@ -46,5 +47,6 @@ PLUGIN = StrategySpec(
         Param("modules", str, None, "phase-2 modules: indices (35, m35, 3,5) or names (view,grasp_head)", nullable=True),
         Param("tau1", int, None, "phase-1 local epochs (default: --local-epochs)", min=1, nullable=True),
         Param("tau2", int, None, "phase-2 local epochs (default: --local-epochs)", min=1, nullable=True),
+        Param("similarity_buffers", bool, False, "let the logged S_m cover the floating-point buffers too"),
     ),
 )

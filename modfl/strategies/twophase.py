@@ -3,7 +3,8 @@
 Round r:
   phase "full":    clients train all modules M for tau1 epochs and upload dw_c; the server forms
                    w^{r+1/2} = w^r + sum_c k_c dw_c and S_m^r for every module.
-  selection:       M~^r = selector(S^r)   (fixed set for static; top-zeta by S_m for adaptive)
+  selection:       M~^r = selector(S^r)   (fixed set for static; top-zeta by S_m for adaptive; S_m over the trainable
+                   parameters, or parameters and floating-point buffers with similarity_buffers)
   phase "partial": the server sends w^{r+1/2} (full), clients train only M~^r for tau2 epochs and upload dw_c[M~^r];
                    w^{r+1}[M~^r] = w^{r+1/2}[M~^r] + sum_c k_c dw_c[M~^r]; finally only w^{r+1}[M~^r] goes down, and
                    clients rebuild w^{r+1} from w^{r+1/2} and that part.
@@ -19,9 +20,11 @@ from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
 
 
 class TwoPhase(Strategy):
-    def __init__(self, tau1: int | None = None, tau2: int | None = None, **params):
-        super().__init__(tau1=tau1, tau2=tau2, **params)
+    def __init__(self, tau1: int | None = None, tau2: int | None = None, similarity_buffers: bool = False, **params):
+        super().__init__(tau1=tau1, tau2=tau2, similarity_buffers=similarity_buffers, **params)
         self.tau1, self.tau2 = tau1, tau2
+        # phase "full" asks for S_m over the trainable parameters; True adds the floating-point buffers
+        self.similarity_buffers = bool(similarity_buffers)
         self.history: list[dict] = []      # per round: S_m and the selected set (for reports and resume)
 
     def setup(self, ctx: StrategyContext) -> None:
@@ -36,7 +39,7 @@ class TwoPhase(Strategy):
     def begin_round(self, r: int) -> Phase:
         mods = self.ctx.modules
         return Phase("full", train=mods, upload=mods, download=mods if r == 0 else (), local_epochs=self.tau1,
-                     similarity=True)
+                     similarity=True, similarity_buffers=self.similarity_buffers)
 
     def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None:
         if phase.name != "full":

@@ -1,0 +1,123 @@
+"""Squared norms and dot products of float32 tensors to float64 accuracy, at close to float32 cost.
+
+Why not the obvious calls: a float32 norm or BLAS dot over a million-element tensor accumulates in float32 lanes, so its
+relative error grows with the length (1e-4 on 3 M elements, measured); that is what put S_m off by 2e-5 and made
+FedLAMA's spread sum_c p_c ||dw_c||^2 - ||G||^2 cancel to a 26 % error at a relative spread of 1e-4. Casting to float64
+first (`vector_norm(t, dtype=torch.float64)`) materialises a double copy and is ~90x slower. Here the tensor is viewed
+as rows of ROW elements: each row is reduced in float32 (short sums, so each is accurate to ~1e-7 and the row errors
+are independent), and the row results are summed in float64; elements that do not fill a row are summed in float64
+directly. The per-element reads are the same single pass a float32 norm makes.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+#: row length of the blocked reductions (float32 partial sums over ROW elements, then float64 across rows)
+ROW = 2048
+#: tensors with fewer rows than this are reduced in float64 outright (a few rows would not average the rounding out)
+ROWS_MIN = 16
+#: slice length for the products of a dot (cache-sized: 256 KiB of float32)
+CHUNK = 1 << 16
+
+
+class SqNorms:
+    """||t||^2 for each tensor of a fixed list of shapes, as Python floats accurate to ~5e-8 relative (a float32 norm
+    is off by 1e-4 on 3 M elements).
+
+    Tensors of at least ROWS_MIN rows take the blocked path (one kernel call each; the row errors are independent and
+    average out over the rows). Smaller tensors and the leftover elements of the rows are gathered into one float64
+    vector and summed there per tensor (they are small, so the float64 work is cheap, and four kernel calls serve all
+    of them; a float32 norm would keep its own ~2e-7 rounding there). The plan is made once per shape list, so a call
+    costs a few Python operations per tensor.
+    A NaN/Inf anywhere gives a non-finite result; so do float32 values whose squares overflow (a row norm is inf then).
+    """
+
+    def __init__(self, numels: Sequence[int]):
+        self.n = len(numels)
+        self.big: list[tuple[int, int]] = []       # (index, elements in full rows)
+        self.small: list[int] = []                 # whole tensors reduced in float64
+        self.tails: list[tuple[int, int]] = []     # (index, first element of the leftover) of big tensors
+        for i, n in enumerate(numels):
+            m = n - n % ROW if n >= ROWS_MIN * ROW else 0
+            if m:
+                self.big.append((i, m))
+                if m < n:
+                    self.tails.append((i, m))
+            else:
+                self.small.append(i)
+        self._row_counts = torch.tensor([m // ROW for _, m in self.big], dtype=torch.long)
+        self._rest_owner = self.small + [i for i, _ in self.tails]
+        self._rest_counts = torch.tensor([numels[i] for i in self.small] + [numels[i] - m for i, m in self.tails],
+                                         dtype=torch.long)
+
+    def __call__(self, tensors: Sequence[torch.Tensor]) -> list[float]:
+        if len(tensors) != self.n:
+            raise ValueError(f"SqNorms: planned for {self.n} tensors, got {len(tensors)}")
+        out = [0.0] * self.n
+        if self.big:
+            rows = []
+            for i, m in self.big:
+                f = tensors[i].reshape(-1)
+                if f.dtype not in (torch.float32, torch.float64):
+                    f = f.float()      # half-precision rows would round at every step and overflow early
+                rows.append(torch.linalg.vector_norm(f[:m].view(-1, ROW), dim=1))
+            sq = torch.cat(rows).double().square_()
+            sums = [float(sq.sum())] if len(self.big) == 1 else \
+                torch.segment_reduce(sq, "sum", lengths=self._row_counts).tolist()
+            for (i, _), v in zip(self.big, sums):
+                out[i] = v
+        if self._rest_owner:
+            rest = [tensors[i].reshape(-1) for i in self.small] + [tensors[i].reshape(-1)[m:] for i, m in self.tails]
+            sq = torch.cat(rest).double().square_()
+            sums = [float(sq.sum())] if len(rest) == 1 else \
+                torch.segment_reduce(sq, "sum", lengths=self._rest_counts).tolist()
+            for i, v in zip(self._rest_owner, sums):
+                out[i] += v
+        return out
+
+
+def sq_norms64(tensors: Sequence[torch.Tensor]) -> list[float]:
+    """`SqNorms` for a one-off list (plans and runs)."""
+    return SqNorms([t.numel() for t in tensors])(tensors)
+
+
+def dot64(a: torch.Tensor, b: torch.Tensor) -> float:
+    """a . b over the flat tensors, accurate to ~1e-8 relative (float32 products, float64 sums of short partials).
+
+    The products go through one reusable cache-sized buffer, so no model-sized temporary is allocated.
+    """
+    x, y = a.reshape(-1), b.reshape(-1)
+    n = x.numel()
+    if n != y.numel():
+        raise ValueError(f"dot64: sizes differ ({n} vs {y.numel()})")
+    if x.dtype != torch.float32 or y.dtype != torch.float32:
+        return float(torch.dot(x.double(), y.double()))
+    tmp = torch.empty(min(n, CHUNK), dtype=torch.float32)
+    partials = []
+    for i in range(0, n, CHUNK):
+        j = min(n, i + CHUNK)
+        t = tmp[:j - i]
+        torch.mul(x[i:j], y[i:j], out=t)
+        full = (j - i) - (j - i) % ROW
+        if full:
+            partials.append(t[:full].view(-1, ROW).sum(1).double())
+        if full < j - i:
+            partials.append(t[full:].double())
+    return float(torch.cat(partials).sum()) if partials else 0.0
+
+
+def dot_sum64(xs: Sequence[torch.Tensor], ys: Sequence[torch.Tensor]) -> float:
+    """sum_k xs[k] . ys[k] to float64 accuracy: `dot64` for large tensors, one float64 dot over all the small ones."""
+    small_x, small_y, total = [], [], 0.0
+    for x, y in zip(xs, ys, strict=True):
+        if x.numel() >= ROWS_MIN * ROW:
+            total += dot64(x, y)
+        else:
+            small_x.append(x.reshape(-1))
+            small_y.append(y.reshape(-1))
+    if small_x:
+        total += float(torch.dot(torch.cat(small_x).double(), torch.cat(small_y).double()))
+    return total
