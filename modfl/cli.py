@@ -172,7 +172,7 @@ def models(
     preset: Optional[str] = typer.Option(None, help="preset"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """The partition table of a model: index, module, parameters, bytes (what --modules refers to)."""
+    """The partition table of a model: index, module, parameters, buffers, bytes (what --modules refers to)."""
     from modfl.core import plugins
     if name is None:
         t = Table(title="models")
@@ -192,22 +192,25 @@ def models(
         raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
     model = spec.factory(preset)
     part = model.partition()
-    rows = part.sizes(model.state_dict())
-    total = {"parameters": sum(r["parameters"] for r in rows), "bytes": sum(r["bytes"] for r in rows)}
+    rows = part.sizes(model.state_dict(), (n for n, _ in model.named_parameters(remove_duplicate=False)))
+    total = {c: sum(r[c] for r in rows) for c in ("parameters", "buffers", "bytes")}
     trainable = sum(p.numel() for p in model.parameters())
     if as_json:
         sys.stdout.write(json.dumps({"model": name, "preset": preset, "modules": rows, "total": total,
                                      "trainable_parameters": trainable}) + "\n")
         return
     t = Table(title=f"{name} ({preset}): {trainable:,} trainable parameters")
-    for c in ("index", "module", "parameters", "bytes", "MB"):
+    for c in ("index", "module", "parameters", "buffers", "bytes", "MB"):
         t.add_column(c, justify="right" if c != "module" else "left")
     for r in rows:
-        t.add_row(str(r["index"]), r["module"], f"{r['parameters']:,}", f"{r['bytes']:,}", f"{r['bytes'] / 1e6:.3f}")
-    t.add_row("", "total", f"{total['parameters']:,}", f"{total['bytes']:,}", f"{total['bytes'] / 1e6:.3f}")
+        t.add_row(str(r["index"]), r["module"], f"{r['parameters']:,}", f"{r['buffers']:,}", f"{r['bytes']:,}",
+                  f"{r['bytes'] / 1e6:.3f}")
+    t.add_row("", "total", f"{total['parameters']:,}", f"{total['buffers']:,}", f"{total['bytes']:,}",
+              f"{total['bytes'] / 1e6:.3f}")
     out.print(t)
-    out.print("parameters/bytes count what travels: parameters and floating-point buffers (BatchNorm statistics); "
-              "integer buffers stay on each client.")
+    out.print("parameters: trainable parameters (what S_m measures); buffers: floating-point buffers (BatchNorm "
+              "statistics), which travel and are averaged too; bytes: everything that travels. Integer buffers stay "
+              "on each client.")
 
 
 @app.command(name="plugins")

@@ -41,11 +41,14 @@ def test_sizes_count_float_tensors_only_and_json_roundtrip():
     m = build("tiny")
     p = m.partition()
     sd = m.state_dict()
-    rows = p.sizes(sd)
+    rows = p.sizes(sd, (n for n, _ in m.named_parameters()))
     assert [r["index"] for r in rows] == [1, 2, 3, 4, 5]
-    # encoder: Linear(16,32) + BN(32) weight,bias,running_mean,running_var; num_batches_tracked (int64) excluded
-    assert rows[0]["parameters"] == 16 * 32 + 32 + 4 * 32
-    assert rows[0]["bytes"] == rows[0]["parameters"] * 4
+    # encoder: Linear(16,32) + BN(32) weight,bias (parameters), running_mean,running_var (buffers);
+    # num_batches_tracked (int64) excluded
+    assert rows[0]["parameters"] == 16 * 32 + 32 + 2 * 32
+    assert rows[0]["buffers"] == 2 * 32
+    assert rows[0]["bytes"] == (rows[0]["parameters"] + rows[0]["buffers"]) * 4
+    assert rows[2]["buffers"] == 0
     assert "encoder.1.num_batches_tracked" not in p.keys_of(sd, ["encoder"])
     assert "encoder.1.num_batches_tracked" in p.keys_of(sd, ["encoder"], travelling_only=False)
     assert ModulePartition.from_json(p.to_json()) == p

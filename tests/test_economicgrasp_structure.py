@@ -150,12 +150,13 @@ def test_partition_covers_state_dict(preset):
 
 
 def test_official_partition_sizes(official):
-    rows = official.partition().sizes(official.state_dict())
+    rows = official.partition().sizes(official.state_dict(), (n for n, _ in official.named_parameters()))
     by = {r["module"]: r for r in rows}
-    # travelling elements = parameters + BN running statistics (num_batches_tracked stays local)
-    assert by["backbone"]["parameters"] == 14_646_816 + 9_536
-    assert by["cy_group"]["parameters"] == 601_142 + 2_048
-    assert by["grasp_head"]["parameters"] == 84_185
+    # parameters match the upstream counts; BN running statistics are the buffers (num_batches_tracked stays local)
+    assert by["backbone"]["parameters"] == 14_646_816 and by["backbone"]["buffers"] == 9_536
+    assert by["cy_group"]["parameters"] == 601_142 and by["cy_group"]["buffers"] == 2_048
+    assert by["grasp_head"]["parameters"] == 84_185 and by["grasp_head"]["buffers"] == 0
+    assert all(r["bytes"] == 4 * (r["parameters"] + r["buffers"]) for r in rows)
     assert [r["index"] for r in rows] == [1, 2, 3, 4, 5]
 
 

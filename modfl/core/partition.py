@@ -173,8 +173,11 @@ class ModulePartition:
                 return m.name
         raise PartitionError(f"key {key!r} belongs to no module")
 
-    def sizes(self, state: Mapping[str, torch.Tensor]) -> list[dict]:
-        """Per module: index, name, parameters (travelling elements), bytes (travelling bytes), tensors."""
+    def sizes(self, state: Mapping[str, torch.Tensor], param_keys: Iterable[str]) -> list[dict]:
+        """Per module: index, name, parameters (elements of the keys in `param_keys`: the model's parameters),
+        buffers (elements of the other travelling tensors: floating-point buffers such as BatchNorm statistics),
+        bytes (all travelling bytes) and tensors (travelling tensors)."""
+        params = set(param_keys)
         assigned = self.assign(state.keys())
         rows = []
         for i, m in enumerate(self.modules, start=1):
@@ -182,14 +185,15 @@ class ModulePartition:
             rows.append({
                 "index": i,
                 "module": m.name,
-                "parameters": int(sum(state[k].numel() for k in ks)),
+                "parameters": int(sum(state[k].numel() for k in ks if k in params)),
+                "buffers": int(sum(state[k].numel() for k in ks if k not in params)),
                 "bytes": int(sum(state[k].numel() * state[k].element_size() for k in ks)),
                 "tensors": len(ks),
             })
         return rows
 
     def module_bytes(self, state: Mapping[str, torch.Tensor]) -> dict[str, int]:
-        return {r["module"]: r["bytes"] for r in self.sizes(state)}
+        return {r["module"]: r["bytes"] for r in self.sizes(state, ())}
 
 
 def _short(items: list[str], n: int = 5) -> str:
