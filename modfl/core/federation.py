@@ -69,6 +69,9 @@ class Federation:
         self.hooks = hooks or Hooks()
         self.config_hash = config_hash
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
+        # S_m measures what training moved: the parameters; buffers travel and count as bytes, but not for S_m
+        # unless a phase asks (docs/architecture.md, "The math")
+        self.param_keys = frozenset(n for n, _ in model.named_parameters(remove_duplicate=False))
         self.client_ids = tuple(range(task.num_clients))
         # weights come from enrolment (what the clients declared), never from reading their data on the server
         if client_samples is None:
@@ -181,7 +184,8 @@ class Federation:
             groups: dict[str, list[str]] = {}
             for k in up_keys:
                 groups.setdefault(self.key_module[k], []).append(k)
-            acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting)
+            acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
+                                    similarity_keys=None if phase.similarity_buffers else self.param_keys)
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []

@@ -143,7 +143,8 @@ class RunDisplay:
             if not self._legend_shown:
                 self._print("S_m below is per module in partition order: " + " ".join(sim))
                 self._legend_shown = True
-            parts.append("S_m " + " ".join(f"{v:.2f}" for v in sim.values()))
+            # None: the module's aggregate update is zero, so S_m is undefined
+            parts.append("S_m " + " ".join("undef" if v is None else f"{v:.2f}" for v in sim.values()))
         parts.append(" ".join(f"{p['phase']}[{self._modules_text(p)}]" for p in phases))
         if eval_line is not None:
             parts.append(self._metric_text(eval_line))

@@ -3,7 +3,8 @@
 Round r:
   phase "full":    clients train all modules M for tau1 epochs and upload dw_c; the server forms
                    w^{r+1/2} = w^r + sum_c k_c dw_c and S_m^r for every module.
-  selection:       M~^r = selector(S^r)   (fixed set for static; top-zeta by S_m for adaptive)
+  selection:       M~^r = selector(S^r)   (fixed set for static; top-zeta by S_m for adaptive; S_m over the trainable
+                   parameters, or parameters and floating-point buffers with similarity_buffers)
   phase "partial": the server sends w^{r+1/2} (full), clients train only M~^r for tau2 epochs and upload dw_c[M~^r];
                    w^{r+1}[M~^r] = w^{r+1/2}[M~^r] + sum_c k_c dw_c[M~^r]; finally only w^{r+1}[M~^r] goes down, and
                    clients rebuild w^{r+1} from w^{r+1/2} and that part.
@@ -21,10 +22,13 @@ from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
 
 class TwoPhase(Strategy):
     """Subclasses implement `select` and declare their own knobs as class attributes (see `modfl.core.params.Knob`);
-    `tau1`/`tau2` are inherited."""
+    `tau1`/`tau2` and `similarity_buffers` are inherited."""
 
     tau1 = Knob(int, None, "phase-1 local epochs (default: --local-epochs)", min=1)
     tau2 = Knob(int, None, "phase-2 local epochs (default: --local-epochs)", min=1)
+    # phase "full" asks for S_m over the trainable parameters; True adds the floating-point buffers
+    similarity_buffers = Knob(bool, False, "let S_m cover the floating-point buffers (BatchNorm running statistics) "
+                              "too, not only the trainable parameters")
 
     def __init__(self, **params):
         super().__init__(**params)
@@ -42,7 +46,7 @@ class TwoPhase(Strategy):
     def begin_round(self, r: int) -> Phase:
         mods = self.ctx.modules
         return Phase("full", train=mods, upload=mods, download=mods if r == 0 else (), local_epochs=self.tau1,
-                     similarity=True)
+                     similarity=True, similarity_buffers=self.similarity_buffers)
 
     def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None:
         if phase.name != "full":
