@@ -233,6 +233,7 @@ def _mount_optional() -> None:
     """Sub-apps from other parts of modfl (data, eval) - mounted when present."""
     import importlib
     for mod, name, help_ in (("modfl.grasp.data_cli", "data", "GraspNet-format data: check a root, synthesise one"),
+                             ("modfl.grasp.predict_cli", "predict", "Grasps of a trained model for a depth image or cloud"),
                              ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation")):
         try:
             module = importlib.import_module(mod)

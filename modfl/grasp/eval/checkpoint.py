@@ -96,11 +96,13 @@ def load_model(cfg: dict, weights: Path, device: str = "cpu"):
     mcfg = cfg["model"]
     spec = plugins.load("models", mcfg["name"])
     if spec.task != "gpd":
-        raise UserError(f"model {spec.name!r} serves task {spec.task!r}; modfl eval scores GraspNet AP of GPD models")
+        raise UserError(f"model {spec.name!r} serves task {spec.task!r}; only GPD models (task 'gpd') are scored "
+                        "by GraspNet AP or predict grasps")
     preset = mcfg.get("preset", spec.default_preset)
     knobs = {k: v for k, v in mcfg.items() if k not in ("name", "preset")}
     model = spec.factory(preset, **knobs)
     state, meta = load_tensors(weights)
+    _check_partition(weights, meta, model, spec.name)
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -119,6 +121,33 @@ def load_model(cfg: dict, weights: Path, device: str = "cpu"):
         raise UserError(f"--device {device!r} is not usable here (try cpu)") from None
     model.eval()
     return spec, model, meta
+
+
+def _check_partition(weights: Path, meta: dict, model, model_name: str) -> None:
+    """A checkpoint written by a federation names its model's partition: a file of another model fails here with
+    the modules it holds, before any tensor is compared."""
+    from modfl.core.partition import ModulePartition
+    from modfl.errors import PartitionError
+
+    if "partition" not in meta or not hasattr(model, "partition"):
+        return
+    try:
+        stored = ModulePartition.from_json(meta["partition"])
+    except PartitionError as exc:
+        raise UserError(f"{weights}: {exc}") from None
+    own = model.partition()
+    if stored != own:
+        raise UserError(f"{weights}: holds modules {', '.join(stored.names)}, but model {model_name!r} has "
+                        f"{', '.join(own.names)}; the checkpoint belongs to another model")
+
+
+def model_num_points(cfg: dict, spec, model) -> int:
+    """Points per cloud the run's model was trained on: the task's setting, else the model's hint, else 20000."""
+    task = cfg.get("task", {}) if isinstance(cfg.get("task"), dict) else {}
+    num_points = int(task.get("num_points") or 0)
+    if not num_points and spec.task_hints is not None:
+        num_points = int(spec.task_hints(model).get("num_points", 0) or 0)
+    return num_points or int(getattr(model, "num_points", 20000))
 
 
 def evaluate_checkpoint(
@@ -148,10 +177,7 @@ def evaluate_checkpoint(
     task = cfg.get("task", {}) if isinstance(cfg.get("task"), dict) else {}
     camera = camera or task.get("camera") or "kinect"
     spec, model, meta = load_model(cfg, weights, device)
-    num_points = int(task.get("num_points") or 0)
-    if not num_points and spec.task_hints is not None:
-        num_points = int(spec.task_hints(model).get("num_points", 0) or 0)
-    num_points = num_points or int(getattr(model, "num_points", 20000))
+    num_points = model_num_points(cfg, spec, model)
 
     scene_ids = scenes_in_root(data_root, split)
     if not scene_ids:

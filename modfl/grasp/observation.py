@@ -1,0 +1,227 @@
+"""What a robot observes, turned into the camera-frame cloud a GPD model predicts on, with one-line errors.
+
+An :class:`Observation` is the frame's whole observed cloud (M, 3) float32 in the camera's optical frame (OpenCV:
+x right, y down, z forward, metres). From a depth image it is built exactly as the GraspNet reader builds a frame
+(``modfl.grasp.pointcloud.frame_cloud``: back-projection, then depth > 0 and the workspace mask, in pixel order),
+so the same frame gives the same points whichever way it arrives. The network later samples its fixed number of
+points from it; the collision filter uses all of it.
+
+File readers for the CLI and for scripts: :func:`read_cloud` (.ply / .pcd via open3d, .npy), :func:`read_depth`
+(16-bit PNG via pillow, .npy), :func:`read_mask` (PNG / .npy, nonzero = keep) and :func:`parse_intrinsics`
+(a 3×3 .npy or ``fx,fy,cx,cy``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from modfl.errors import UserError
+from modfl.grasp.pointcloud import frame_cloud
+
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
+DEPTH_SUFFIXES = (".png", ".npy")
+MASK_SUFFIXES = (".png", ".npy")
+
+
+@dataclass
+class Observation:
+    """One frame's observed cloud. ``prep_s`` is the time spent building it (counted as pre-processing)."""
+
+    points: np.ndarray
+    source: str = "cloud"
+    intrinsics: np.ndarray | None = None  # the 3×3 K when the frame came from a depth image (used for pictures)
+    prep_s: float = field(default=0.0, repr=False)
+
+    @classmethod
+    def from_cloud(cls, points, source: str = "cloud") -> "Observation":
+        """A camera-frame (N, 3) cloud in metres; every point must be finite (drop NaN rows before calling)."""
+        t0 = time.perf_counter()
+        pts = check_cloud(points, source)
+        return cls(pts, source, None, time.perf_counter() - t0)
+
+    @classmethod
+    def from_depth(cls, depth, intrinsics, mask=None, depth_scale: float = 1000.0, source: str = "depth") -> "Observation":
+        """A depth image (H, W): uint16 in units of 1/depth_scale m (GraspNet and RealSense: mm, scale 1000) or float
+        (ROS 32FC1: metres, scale 1). Pixels ≤ 0 or non-finite have no depth. ``mask`` (H, W), nonzero = inside the
+        workspace, restricts the cloud as the reader's workspace mask does."""
+        t0 = time.perf_counter()
+        d = check_depth(depth, source)
+        K = as_intrinsics(intrinsics, source)
+        check_principal_point(K, d.shape, source)
+        scale = float(depth_scale)
+        if not np.isfinite(scale) or scale <= 0:
+            raise UserError(f"{source}: depth scale is {depth_scale}; it must be > 0 (raw units per metre: 1000 for mm)")
+        cloud, keep = frame_cloud(d, None, K, scale, None)
+        if d.dtype.kind == "f":
+            keep &= np.isfinite(d)
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.shape != d.shape:
+                raise UserError(f"{source}: workspace mask has shape {m.shape} but the depth image {d.shape}; "
+                                "they must match pixel for pixel")
+            keep &= m != 0
+        if not keep.any():
+            raise UserError(f"{source}: no pixel has depth > 0{' inside the workspace mask' if mask is not None else ''}; "
+                            "check the depth image, its scale and the mask")
+        return cls(cloud[keep].astype(np.float32, copy=False), source, K, time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------- validation
+
+
+def check_cloud(points, source: str = "cloud") -> np.ndarray:
+    try:
+        arr = np.asarray(points)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"{source}: not an array of points ({exc})") from None
+    if arr.dtype.kind not in "fiu":
+        raise UserError(f"{source}: points have dtype {arr.dtype}; pass an (N, 3) float array in metres")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise UserError(f"{source}: points have shape {arr.shape}; pass an (N, 3) array (x, y, z per row, camera frame, m)")
+    if arr.shape[0] == 0:
+        raise UserError(f"{source}: the cloud is empty (0 points); nothing to grasp")
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise UserError(f"{source}: {len(bad)} of {len(arr)} points are NaN or infinite (first at row {bad[0]}); "
+                        "drop them first, e.g. points[np.isfinite(points).all(axis=1)]")
+    return arr.astype(np.float32, copy=False)
+
+
+def check_depth(depth, source: str = "depth") -> np.ndarray:
+    d = np.asarray(depth)
+    if d.dtype != np.uint16 and d.dtype.kind != "f":
+        raise UserError(f"{source}: depth has dtype {d.dtype}; pass uint16 (raw units, e.g. mm with depth scale 1000) "
+                        "or float (e.g. metres with depth scale 1)")
+    if d.ndim != 2 or min(d.shape) < 2:
+        raise UserError(f"{source}: depth has shape {d.shape}; pass one single-channel (H, W) image")
+    return d
+
+
+def as_intrinsics(intrinsics, source: str = "intrinsics") -> np.ndarray:
+    """A 3×3 camera matrix from a 3×3 array or the four numbers (fx, fy, cx, cy)."""
+    try:
+        K = np.asarray(intrinsics, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UserError(f"{source}: intrinsics are not numbers; pass a 3x3 matrix K or fx,fy,cx,cy") from None
+    if K.shape == (4,):
+        fx, fy, cx, cy = K
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif K.shape != (3, 3):
+        raise UserError(f"{source}: intrinsics have shape {K.shape}; pass a 3x3 matrix K or the four numbers fx,fy,cx,cy")
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise UserError(f"{source}: intrinsics need finite fx > 0 and fy > 0 (got fx={K[0, 0]}, fy={K[1, 1]})")
+    return K
+
+
+def check_principal_point(K: np.ndarray, shape: tuple[int, int], source: str) -> None:
+    # a depth image at another resolution than its intrinsics (a downscaled stream with full-size K) puts the
+    # principal point outside the image; the cloud would be silently distorted
+    h, w = shape
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise UserError(f"{source}: depth image is {w}x{h} but the intrinsics' principal point is ({cx:g}, {cy:g}); "
+                        "the depth must have the resolution the intrinsics were calibrated for")
+
+
+# ---------------------------------------------------------------- files
+
+
+def _suffix(path: Path, allowed: tuple[str, ...], what: str, hint: str = "") -> str:
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in allowed:
+        raise UserError(f"{path}: unknown {what} file type {suffix or '(none)'!r}; use {', '.join(allowed)}{hint}")
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    return suffix
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise UserError(f"{path}: not a plain numeric .npy ({exc})") from None
+
+
+def read_cloud(path: Path) -> np.ndarray:
+    """(N, 3) float32 points from .ply / .pcd (open3d) or .npy; validated (non-empty, finite)."""
+    path = Path(path)
+    suffix = _suffix(path, CLOUD_SUFFIXES, "point-cloud", " (a depth image goes with --depth)")
+    if suffix == ".npy":
+        arr = _load_npy(path)
+    else:
+        import open3d as o3d
+
+        # open3d reports unreadable files on its own console; keep the CLI's output to our one line
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            pcd = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+        arr = np.asarray(pcd.points)
+        if arr.shape[0] == 0:
+            raise UserError(f"{path}: the cloud is empty (0 points read; is it a valid {suffix} file?)")
+    return check_cloud(arr, str(path))
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """(H, W) depth from a 16-bit single-channel PNG (uint16) or a .npy (uint16 or float)."""
+    path = Path(path)
+    suffix = _suffix(path, DEPTH_SUFFIXES, "depth-image", " (a point cloud goes with --cloud)")
+    if suffix == ".npy":
+        return check_depth(_load_npy(path), str(path))
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            mode = im.mode
+            arr = np.array(im)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise UserError(f"{path}: not a readable PNG ({type(exc).__name__})") from None
+    if mode.startswith("I;16"):
+        arr = arr.astype(np.uint16, copy=False)
+    elif mode == "I" and arr.size and arr.min() >= 0 and arr.max() < 65536:
+        arr = arr.astype(np.uint16)  # pillow opens some 16-bit greyscale PNGs as 32-bit integers
+    else:
+        raise UserError(f"{path}: PNG mode {mode} ({arr.dtype}, shape {arr.shape}); depth must be a single-channel "
+                        "16-bit PNG (uint16, units of --depth-scale)")
+    return check_depth(arr, str(path))
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """(H, W) bool workspace mask from a PNG or .npy; nonzero pixels are inside the workspace."""
+    path = Path(path)
+    suffix = _suffix(path, MASK_SUFFIXES, "mask")
+    if suffix == ".npy":
+        arr = _load_npy(path)
+    else:
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(path) as im:
+                arr = np.array(im)
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+            raise UserError(f"{path}: not a readable PNG ({type(exc).__name__})") from None
+    if arr.ndim != 2 or arr.dtype.kind not in "biuf":
+        raise UserError(f"{path}: mask has shape {arr.shape} and dtype {arr.dtype}; pass one single-channel (H, W) image")
+    return arr != 0
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+    """``K.npy`` (3×3, or the 4 numbers) or ``fx,fy,cx,cy``."""
+    text = str(text).strip()
+    if text.lower().endswith(".npy"):
+        path = Path(text)
+        if not path.is_file():
+            raise UserError(f"{path}: no such intrinsics file")
+        return as_intrinsics(_load_npy(path), str(path))
+    parts = [p for p in text.replace(" ", ",").split(",") if p]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise UserError(f"intrinsics {text!r}: pass a 3x3 K.npy file or four numbers fx,fy,cx,cy") from None
+    if len(values) != 4:
+        raise UserError(f"intrinsics {text!r} hold {len(values)} numbers; pass four (fx,fy,cx,cy) or a 3x3 K.npy file")
+    return as_intrinsics(values, "intrinsics")
