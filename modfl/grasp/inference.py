@@ -222,9 +222,9 @@ def predict(model, cloud=None, *, depth=None, intrinsics=None, mask=None, depth_
 
     ``model``: a :class:`GraspPredictor`, a GPD ``torch.nn.Module``, or a checkpoint path (loaded on every call: in a
     control loop build a ``GraspPredictor`` once instead). Give either ``cloud`` ((N, 3) array, or a list of them) or
-    ``depth`` ((H, W) array, a (B, H, W) stack or a list) with ``intrinsics`` (3×3 or fx, fy, cx, cy; one for all
+    ``depth`` ((H, W) array, or a list of them) with ``intrinsics`` (3×3 or fx, fy, cx, cy; one for all
     frames or a list) and optionally ``mask`` (the workspace, nonzero = keep; one or a list). ``options`` are
-    :class:`PredictOptions` fields (``top_k``, ``nms``, ``collision_thresh``, ...). A list (or stack) in gives a list out.
+    :class:`PredictOptions` fields (``top_k``, ``nms``, ``collision_thresh``, ...). A list in gives a list out.
     """
     if (cloud is None) == (depth is None):
         raise UserError("give exactly one of cloud= (points) or depth= (with intrinsics=)")
@@ -246,10 +246,14 @@ def predict(model, cloud=None, *, depth=None, intrinsics=None, mask=None, depth_
     else:
         if intrinsics is None:
             raise UserError("depth= needs intrinsics= (a 3x3 K or fx, fy, cx, cy)")
-        batched = isinstance(depth, (list, tuple)) or (isinstance(depth, np.ndarray) and depth.ndim == 3)
+        # only a list is a batch: a 3-D array would be ambiguous between a stack and an (H, W, C) image
+        batched = isinstance(depth, (list, tuple))
         depths = list(depth) if batched else [depth]
-        Ks = _per_frame(intrinsics, len(depths), "intrinsics", lambda k: np.shape(k) in ((3, 3), (4,)))
-        masks = _per_frame(mask, len(depths), "mask", lambda m: m is None or np.ndim(m) == 2)
+        if batched:
+            Ks = _per_frame(intrinsics, len(depths), "intrinsics", lambda k: np.shape(k) in ((3, 3), (4,)))
+            masks = _per_frame(mask, len(depths), "mask", lambda m: m is None or np.ndim(m) == 2)
+        else:
+            Ks, masks = [intrinsics], [mask]
         obs = [Observation.from_depth(d, k, m, depth_scale, f"depth {i}" if batched else "depth")
                for i, (d, k, m) in enumerate(zip(depths, Ks, masks))]
     result = predictor.predict(obs, seed)
