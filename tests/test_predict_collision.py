@@ -55,11 +55,12 @@ def test_matches_reference_on_random_scenes():
     grasps = make_grasps(rng, 300)
     for approach, thresh, empty_thresh in ((0.05, 0.01, 0.1), (0.003, 0.05, 0.01)):
         cfg = CollisionConfig(collision_thresh=thresh, voxel_size=0.01, approach_dist=approach, empty_thresh=empty_thresh)
-        res = detect_collisions(torch.from_numpy(scene), grasps, cfg)
         iou, coll, empty = reference(scene.astype(np.float64), grasps, 0.01, approach, thresh, empty_thresh)
-        np.testing.assert_allclose(res.iou, iou, rtol=1e-5, atol=1e-6)
-        assert (res.collision == coll).all() and (res.empty == empty).all()
-        assert 0 < coll.sum() < len(grasps)  # both outcomes occur, so the comparison means something
+        assert 0 < coll.sum() < len(grasps) and 0 < empty.sum() < len(grasps)  # both outcomes occur
+        for method in ("tree", "dense"):  # the CPU's KD-tree path and the accelerator's dense path
+            res = detect_collisions(torch.from_numpy(scene), grasps, cfg, method=method)
+            np.testing.assert_allclose(res.iou, iou, rtol=1e-5, atol=1e-6)
+            assert (res.collision == coll).all() and (res.empty == empty).all(), method
 
 
 def _one_grasp(width=0.06, depth=0.02):
@@ -121,10 +122,11 @@ def test_chunking_and_filter_keep_order():
     grasps = make_grasps(rng, 200)
     cfg = CollisionConfig()
     ds = voxel_downsample(torch.from_numpy(scene), cfg.voxel_size)
-    whole = detect_collisions(ds, grasps, cfg)
-    small = detect_collisions(ds, grasps, cfg, chunk_elems=len(ds) * 7)  # 7 grasps per chunk
-    assert (whole.collision == small.collision).all()
-    np.testing.assert_array_equal(whole.iou, small.iou)
+    for method in ("tree", "dense"):
+        whole = detect_collisions(ds, grasps, cfg, method=method)
+        small = detect_collisions(ds, grasps, cfg, chunk_elems=7000, method=method)  # a few grasps per chunk
+        assert (whole.collision == small.collision).all()
+        np.testing.assert_array_equal(whole.iou, small.iou)
     kept, res = filter_collisions(scene, grasps, cfg)
     np.testing.assert_array_equal(kept, grasps[~res.rejected])  # kept rows stay in input order
     assert 0 < len(kept) < len(grasps)

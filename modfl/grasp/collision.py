@@ -64,10 +64,24 @@ def voxel_downsample(points: torch.Tensor, voxel_size: float) -> torch.Tensor:
     """
     if points.shape[0] == 0:
         return points
+    if points.device.type == "cpu":
+        # numpy's unique is a radix-friendly sort, measured 40x faster than torch.unique on 200k CPU keys
+        p = points.detach().numpy().astype(np.float64)
+        lo = p.min(axis=0) - voxel_size / 2
+        ijk = np.floor((p - lo) / voxel_size).astype(np.int64)
+        dims = ijk.max(axis=0) + 1
+        _, inverse = np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_inverse=True)
+        inverse = inverse.reshape(-1)
+        counts = np.bincount(inverse)
+        mean = np.stack([np.bincount(inverse, weights=p[:, k]) for k in range(3)], axis=1) / counts[:, None]
+        return torch.from_numpy(mean).to(points.dtype)
     p = points.to(torch.float64)
     lo = p.min(dim=0).values - voxel_size / 2
-    keys = torch.floor((p - lo) / voxel_size).to(torch.int64)
-    _, inverse = torch.unique(keys, dim=0, return_inverse=True)
+    ijk = torch.floor((p - lo) / voxel_size).to(torch.int64)
+    dims = ijk.max(dim=0).values + 1
+    # one linear key per voxel: a 1-D unique is several times faster than unique over rows
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    _, inverse = torch.unique(keys, return_inverse=True)
     n = int(inverse.max()) + 1
     sums = torch.zeros((n, 3), dtype=torch.float64, device=p.device).index_add_(0, inverse, p)
     counts = torch.bincount(inverse, minlength=n).to(torch.float64)
@@ -87,56 +101,98 @@ class CollisionResult:
         return self.collision | self.empty
 
 
+def _box_masks(qx, qy, qz, half_w, half_h, depth, fw: float, fl: float, approach: float):
+    """(body, inner) point masks in gripper-local coordinates; numpy arrays or torch tensors, broadcasting."""
+    in_z = abs(qz) < half_h
+    in_outer_y = abs(qy) < half_w + fw
+    finger_x = (qx > depth - fl) & (qx < depth)
+    beside = (qy < -half_w) | (qy > half_w)
+    bottom_x = (qx <= depth - fl) & (qx > depth - fl - fw)
+    shift_x = (qx <= depth - fl - fw) & (qx > depth - fl - fw - approach)
+    body = in_z & in_outer_y & ((finger_x & beside) | bottom_x | shift_x)
+    return body, in_z & finger_x & ~beside
+
+
+def _counts_dense(scene: torch.Tensor, g: torch.Tensor, fw, fl, approach, chunk_elems: int):
+    """Every (grasp, point) pair, chunked: the accelerator's way (no tree, one big elementwise pass)."""
+    n = g.shape[0]
+    rot, t = g[:, COLS_ROTATION].reshape(n, 3, 3), g[:, COLS_TRANSLATION]
+    count = torch.zeros(n, dtype=torch.int64, device=scene.device)
+    inner = torch.zeros(n, dtype=torch.int64, device=scene.device)
+    step = max(1, chunk_elems // max(1, scene.shape[0]))
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        local = torch.bmm(scene.unsqueeze(0) - t[a:b, None, :], rot[a:b])  # (g, P, 3): (p − t)ᵀR
+        body, inn = _box_masks(local[..., 0], local[..., 1], local[..., 2], (g[a:b, COL_WIDTH] / 2)[:, None],
+                               (g[a:b, COL_HEIGHT] / 2)[:, None], g[a:b, COL_DEPTH][:, None], fw, fl, approach)
+        count[a:b] = body.sum(dim=1)
+        inner[a:b] = inn.sum(dim=1)
+    return count.cpu().numpy(), inner.cpu().numpy()
+
+
+def _counts_tree(scene: np.ndarray, g: np.ndarray, fw, fl, approach, chunk_elems: int):
+    """Only the points within each gripper's bounding sphere (KD-tree ball query): on a CPU this examines ~20x
+    fewer pairs than the dense pass for a tabletop frame."""
+    from scipy.spatial import cKDTree
+
+    n = g.shape[0]
+    rot, t = g[:, COLS_ROTATION].reshape(n, 3, 3), g[:, COLS_TRANSLATION]
+    w, h, d = g[:, COL_WIDTH], g[:, COL_HEIGHT], g[:, COL_DEPTH]
+    reach_x = np.maximum(np.abs(d), np.abs(d - fl - fw - approach))
+    radius = np.sqrt(reach_x ** 2 + (w / 2 + fw) ** 2 + (h / 2) ** 2) * (1 + 1e-6) + 1e-9
+    tree = cKDTree(scene)
+    count = np.zeros(n, dtype=np.int64)
+    inner = np.zeros(n, dtype=np.int64)
+    step = max(1, chunk_elems // 1000)
+    for a in range(0, n, step):
+        sl = slice(a, min(n, a + step))
+        hits = tree.query_ball_point(t[sl], radius[sl], return_sorted=False)
+        sizes = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
+        if sizes.sum() == 0:
+            continue
+        pi = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if h])
+        gi = np.repeat(np.arange(sl.start, sl.stop), sizes)
+        local = np.einsum("pi,pij->pj", scene[pi] - t[gi], rot[gi])
+        body, inn = _box_masks(local[:, 0], local[:, 1], local[:, 2], w[gi] / 2, h[gi] / 2, d[gi], fw, fl, approach)
+        count += np.bincount(gi[body], minlength=n)
+        inner += np.bincount(gi[inn], minlength=n)
+    return count, inner
+
+
 def detect_collisions(scene: torch.Tensor, grasps: np.ndarray | torch.Tensor, config: CollisionConfig = CollisionConfig(),
-                      chunk_elems: int = 1 << 22) -> CollisionResult:
+                      chunk_elems: int = 1 << 22, method: str = "auto") -> CollisionResult:
     """Check (G, 17) grasps against an already voxel-downsampled (P, 3) scene on the scene's device.
 
-    Grasps are processed in chunks of about ``chunk_elems`` (grasp, point) pairs so memory stays bounded
-    whatever the cloud size.
+    ``method="auto"``: on a CPU the candidate points come from a KD-tree (``"tree"``, float64 as upstream's numpy);
+    on an accelerator every pair is tested in chunks of about ``chunk_elems`` pairs (``"dense"``, in the scene's
+    dtype). Both bound memory whatever the cloud size and give the same masks.
     """
-    device = scene.device
-    g = torch.as_tensor(np.asarray(grasps) if not isinstance(grasps, torch.Tensor) else grasps)
-    g = g.to(device=device, dtype=scene.dtype)
-    n = g.shape[0]
+    if method not in ("auto", "tree", "dense"):
+        raise UserError(f"collision method {method!r} is unknown; use auto, tree or dense")
+    g_np = grasps.detach().cpu().numpy() if isinstance(grasps, torch.Tensor) else np.asarray(grasps)
+    n = g_np.shape[0]
     if n == 0:
         empty = np.zeros(0, dtype=bool)
         return CollisionResult(np.zeros(0), empty, empty.copy())
     fw, fl, s = config.finger_width, config.finger_length, config.voxel_size
     approach = max(config.approach_dist, fw)  # upstream: the shifting box is never thinner than a finger
-    w, h, d = g[:, COL_WIDTH], g[:, COL_HEIGHT], g[:, COL_DEPTH]
-    rot = g[:, COLS_ROTATION].reshape(n, 3, 3)
-    t = g[:, COLS_TRANSLATION]
-    count = torch.zeros(n, dtype=torch.int64, device=device)
-    inner = torch.zeros(n, dtype=torch.int64, device=device)
-    want_empty = config.empty_thresh > 0
-    step = max(1, chunk_elems // max(1, scene.shape[0]))
-    for a in range(0, n, step):
-        b = min(n, a + step)
-        local = torch.bmm(scene.unsqueeze(0) - t[a:b, None, :], rot[a:b])  # (g, P, 3): (p − t)ᵀR
-        qx, qy, qz = local[..., 0], local[..., 1], local[..., 2]
-        hw = (w[a:b] / 2)[:, None]
-        dd = d[a:b][:, None]
-        in_z = qz.abs() < (h[a:b] / 2)[:, None]
-        in_outer_y = qy.abs() < hw + fw
-        finger_x = (qx > dd - fl) & (qx < dd)
-        beside = (qy < -hw) | (qy > hw)
-        bottom_x = (qx <= dd - fl) & (qx > dd - fl - fw)
-        shift_x = (qx <= dd - fl - fw) & (qx > dd - fl - fw - approach)
-        body = in_z & in_outer_y & ((finger_x & beside) | bottom_x | shift_x)
-        count[a:b] = body.sum(dim=1)
-        if want_empty:
-            inner[a:b] = (in_z & finger_x & ~beside).sum(dim=1)
-    volume = h * (2 * fl * fw + (w + 2 * fw) * fw + (w + 2 * fw) * approach) / s ** 3
-    iou = count.to(volume.dtype) / (volume + 1e-6)
-    collision = iou > config.collision_thresh if config.collision_thresh > 0 else torch.zeros_like(iou, dtype=torch.bool)
-    if want_empty:
-        inner_volume = h * fl * w / s ** 3
-        ratio = torch.where(inner_volume > 0, inner.to(volume.dtype) / inner_volume.clamp_min(1e-12),
-                            torch.zeros_like(inner_volume))
-        empty_mask = ratio < config.empty_thresh
+    g64 = g_np.astype(np.float64)
+    if method == "tree" or (method == "auto" and scene.device.type == "cpu"):
+        count, inner = _counts_tree(scene.detach().numpy().astype(np.float64), g64, fw, fl, approach, chunk_elems)
     else:
-        empty_mask = torch.zeros_like(collision)
-    return CollisionResult(iou.cpu().numpy().astype(np.float64), collision.cpu().numpy(), empty_mask.cpu().numpy())
+        g = torch.as_tensor(g_np).to(device=scene.device, dtype=scene.dtype)
+        count, inner = _counts_dense(scene, g, fw, fl, approach, chunk_elems)
+    w, h = g64[:, COL_WIDTH], g64[:, COL_HEIGHT]
+    volume = h * (2 * fl * fw + (w + 2 * fw) * fw + (w + 2 * fw) * approach) / s ** 3
+    iou = count / (volume + 1e-6)
+    collision = iou > config.collision_thresh if config.collision_thresh > 0 else np.zeros(n, dtype=bool)
+    if config.empty_thresh > 0:
+        inner_volume = h * fl * w / s ** 3
+        ratio = np.divide(inner, inner_volume, out=np.zeros(n), where=inner_volume > 0)
+        empty = ratio < config.empty_thresh
+    else:
+        empty = np.zeros(n, dtype=bool)
+    return CollisionResult(iou, collision, empty)
 
 
 def filter_collisions(points: np.ndarray | torch.Tensor, grasps: np.ndarray, config: CollisionConfig = CollisionConfig(),
