@@ -208,8 +208,15 @@ def test_checkpoint_errors_through_the_cli(run_dir, frame_files, tmp_path):
     (other / "config.toml").write_text((run_dir / "config.toml").read_text())
     save_tensors(other / "final.safetensors", {"w": torch.zeros(2)},
                  {"round": "1", "partition": '[{"name":"w","prefixes":["w"]}]'})
+    preset = tmp_path / "preset"  # the run's tensors under a config naming another preset
+    (preset / "checkpoints").mkdir(parents=True)
+    cfg = (run_dir / "config.toml").read_text()
+    assert 'preset = "tiny"' in cfg
+    (preset / "config.toml").write_text(cfg.replace('preset = "tiny"', 'preset = "paper"'))
+    (preset / "final.safetensors").write_bytes((run_dir / "final.safetensors").read_bytes())
     cloud = frame_files["dir"] / "cloud.ply"
-    for ckpt, expect in ((never, "finished at least one round"), (other, "belongs to another model")):
+    for ckpt, expect in ((never, "finished at least one round"), (other, "belongs to another model"),
+                         (preset, "preset 'paper'")):
         r = run("predict", ckpt, "--cloud", cloud)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and expect in lines[0], r.stderr
