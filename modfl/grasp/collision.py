@@ -1,5 +1,6 @@
 """Model-free collision filtering of predicted grasps against the observed cloud (graspnet-baseline's
-``ModelFreeCollisionDetector`` semantics), vectorised in torch so it runs where the model runs (CPU or CUDA).
+``ModelFreeCollisionDetector`` semantics), vectorised, where the model runs: KD-tree candidates in numpy on a CPU,
+one chunked dense torch pass on an accelerator.
 
 The scene is the frame's whole observed cloud (not the network's sample), voxel-downsampled as open3d's
 ``voxel_down_sample`` does: voxel index ⌊(p − (min − s/2)) / s⌋, one point per occupied voxel at the mean of its
