@@ -153,6 +153,10 @@ class GraspPredictor:
 
     def with_options(self, **changes) -> "GraspPredictor":
         """The same model with other post-processing options (the model is shared, not copied)."""
+        unknown = sorted(set(changes) - set(PredictOptions.__dataclass_fields__))
+        if unknown:
+            raise UserError(f"unknown predict option(s) {', '.join(unknown)}; "
+                            f"known: {', '.join(PredictOptions.__dataclass_fields__)}")
         return GraspPredictor(self.model, self.num_points, replace(self.options, **changes), self.info)
 
     def _sync(self) -> None:
