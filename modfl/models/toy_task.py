@@ -11,19 +11,25 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from modfl.core.params import Param
+from modfl.core.params import Configurable, Knob
 from modfl.core.plugins import TaskSpec
 from modfl.core.task import Task
 from modfl.models.toy import IN_DIM, N_CLASSES, REG_DIM
 
 
-class ToyTask(Task):
+class ToyTask(Task, Configurable):
     splits = ("test",)
     primary_metric = "accuracy"
+    config_where = "task toy"
+    # the task's parameters, declared once (flags, config keys and validation derive from them)
+    samples_per_client = Knob(int, 64, "training samples per client", min=1)
+    heterogeneity = Knob(float, 1.0, "client input shift (0 = IID)", min=0.0)
+    test_samples = Knob(int, 512, "test split size", min=1)
+    batch_size = Knob(int, 16, "local batch size", min=1)
 
-    def __init__(self, num_clients: int, seed: int, samples_per_client: int = 64, heterogeneity: float = 1.0,
-                 test_samples: int = 512, batch_size: int = 16):
-        self.batch_size = batch_size
+    def __init__(self, num_clients: int, seed: int, **knobs):
+        self.configure(knobs)
+        samples_per_client, heterogeneity, test_samples = self.samples_per_client, self.heterogeneity, self.test_samples
         g = torch.Generator().manual_seed(1234)          # the teacher is part of the task, not of the run seed
         self.teacher_w1 = torch.randn(IN_DIM, 32, generator=g)
         self.teacher_w2 = torch.randn(32, N_CLASSES + REG_DIM, generator=g) / 4
@@ -68,10 +74,5 @@ PLUGIN = TaskSpec(
     name="toy",
     description="synthetic teacher-student classification+regression with shifted (non-IID) clients",
     factory=build,
-    params=(
-        Param("samples_per_client", int, 64, "training samples per client", min=1),
-        Param("heterogeneity", float, 1.0, "client input shift (0 = IID)", min=0.0),
-        Param("test_samples", int, 512, "test split size", min=1),
-        Param("batch_size", int, 16, "local batch size", min=1),
-    ),
+    config=ToyTask,           # the parameters are ToyTask's knobs
 )
