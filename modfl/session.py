@@ -138,8 +138,9 @@ class Assembled:
         torch.manual_seed(seed)
         self.model = mspec.factory(config["model"]["preset"], **_knobs(config["model"])).to(device)
         task_kwargs = _knobs(config["task"])
-        if _accepts(tspec.factory, "hints"):
-            task_kwargs["hints"] = model_hints(mspec, self.model)
+        hints = model_hints(mspec, self.model)
+        if hints and _accepts(tspec.factory, "hints"):
+            task_kwargs["hints"] = hints
         self.task = tspec.factory(num_clients=run["clients"], seed=seed, **task_kwargs)
         self.partition = self.model.partition()
         self.partition.validate(self.model.state_dict().keys())
