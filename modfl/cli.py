@@ -230,17 +230,22 @@ def plugins_cmd(as_json: bool = typer.Option(False, "--json")) -> None:
 
 
 def _mount_optional() -> None:
-    """Sub-apps from other parts of modfl (data, eval) - mounted when present."""
+    """Sub-apps and commands from other parts of modfl (data, eval, experiment, report) - mounted when present."""
     import importlib
     for mod, name, help_ in (("modfl.grasp.data_cli", "data", "GraspNet-format data: check a root, synthesise one"),
-                             ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation")):
+                             ("modfl.grasp.eval.cli", "eval", "GraspNet AP evaluation"),
+                             ("modfl.experiments.cli:experiment", "experiment", None),
+                             ("modfl.experiments.cli:report", "report", None)):
+        mod, _, attr = mod.partition(":")
         try:
             module = importlib.import_module(mod)
         except ModuleNotFoundError as e:
             if e.name and e.name.startswith(mod.rsplit(".", 1)[0]):
                 continue
             raise
-        if hasattr(module, "command"):  # a single command: a positional argument cannot sit on a group
+        if attr:  # one of several single commands of a module (help from its docstring)
+            app.command(name=name)(getattr(module, attr))
+        elif hasattr(module, "command"):  # a single command: a positional argument cannot sit on a group
             app.command(name=name, help=help_)(module.command)
         else:
             app.add_typer(module.app, name=name, help=help_)

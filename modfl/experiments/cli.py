@@ -1,0 +1,141 @@
+"""`modfl experiment SUITE.toml` and `modfl report RUN_DIR... | SUITE_DIR` (docs/experiments.md).
+
+Two single commands (positional arguments cannot sit on a typer group), mounted by `modfl.cli`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from modfl.errors import UserError
+
+out = Console()
+err = Console(stderr=True)
+
+
+def experiment(
+    suite_file: Path = typer.Argument(..., help="suite TOML (suites/cpu.toml, suites/paper.toml, or your own)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="suite output directory (default runs/suite-<name>)"),
+    only: Optional[list[str]] = typer.Option(None, "--only", help="run only these methods (repeatable, or comma-separated)"),
+    sets: Optional[list[str]] = typer.Option(None, "--set", help="override every run's config: SECTION.KEY=VALUE "
+                                             "(TOML value; repeatable), e.g. --set run.rounds=1"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="show the plan and each run's state; train nothing"),
+    jobs: int = typer.Option(1, "--jobs", min=1, help="runs trained at the same time (each gets cores / jobs threads)"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads per run (default cores / jobs)"),
+) -> None:
+    """Train every (method, seed) of a suite, one `modfl train` process per run; finished runs are skipped, crashed
+    ones resumed. Rerun the same command to continue an interrupted suite."""
+    from modfl.experiments.runner import classify, execute, fmt_duration, train_command, validate_configs, \
+        write_suite_files
+    from modfl.experiments.suite import load_suite
+
+    suite = load_suite(suite_file)
+    out_dir = out_dir or Path("runs") / f"suite-{suite.name}"
+    only_list = [o.strip() for item in only or [] for o in item.split(",") if o.strip()]
+    runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None)
+    write_suite_files(suite, out_dir, runs)
+    validate_configs(runs)
+    statuses = [classify(r) for r in runs]
+    t = Table(title=f"suite {suite.name}: {len(suite.methods)} methods x {len(suite.seeds)} seeds -> {out_dir}")
+    for c in ("method", "seed", "strategy", "rounds", "state", "detail"):
+        t.add_column(c)
+    for st in statuses:
+        r = st.run
+        params = " ".join(f"{k}={v}" for k, v in r.config["strategy"].items() if k != "name")
+        t.add_row(escape(r.method), str(r.seed), escape(f"{r.config['strategy']['name']} {params}".strip()),
+                  str(r.config["run"].get("rounds", "default")), st.state, escape(st.detail))
+    out.print(t)
+    bad = [st for st in statuses if st.state == "mismatch"]
+    if bad:
+        raise UserError(bad[0].detail)
+    if dry_run:
+        for st in statuses:
+            if st.state != "done":
+                out.print(escape(" ".join(train_command(st))), highlight=False, soft_wrap=True)
+        return
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rounds"),
+                  TimeElapsedColumn(), TextColumn("{task.fields[eta]}"), console=err, transient=False) as bar:
+        total = sum(int(st.run.config["run"].get("rounds") or 0) for st in statuses)
+        task = bar.add_task(f"suite {suite.name}", total=total, eta="")
+
+        def update(info: dict) -> None:
+            bar.update(task, completed=info["done_rounds"],
+                       description=f"suite {suite.name}: {info['runs_done']}/{info['runs_total']} runs"
+                                   + (f", {info['failed']} failed" if info["failed"] else ""),
+                       eta=f"ETA {fmt_duration(info['eta_s'])}  " + escape(", ".join(info["running"])))
+
+        outcomes = execute(statuses, jobs=jobs, threads=threads, on_update=update)
+    failed = [o for o in outcomes if o.state == "failed"]
+    ran = [o for o in outcomes if o.state == "finished"]
+    out.print(f"{len(ran)} trained, {sum(o.state == 'done' for o in outcomes)} already done, {len(failed)} failed; "
+              f"report: modfl report {out_dir}")
+    for o in failed:
+        err.print(f"[red]failed[/] {escape(o.run.method)} seed {o.run.seed} (exit {o.rc}); log {escape(str(o.log))}; "
+                  "rerun the same command to resume it", highlight=False)
+    if failed:
+        raise typer.Exit(1)
+
+
+def report(
+    paths: list[Path] = typer.Argument(..., help="run directories, or a suite output directory"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="where table.md/csv and plots go "
+                                           "(default <SUITE_DIR>/report, or ./report for several paths)"),
+    budget_gb: Optional[float] = typer.Option(None, "--budget-gb", help="compare methods at this communication "
+                                              "(default: the largest budget every communicating method reached)"),
+    metric: Optional[str] = typer.Option(None, "--metric", help="metric to report (default AP, or the task's)"),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="write the PNG plots"),
+    as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
+) -> None:
+    """Table I over seeds (mean ± std), communication GB, computation seconds, and the winner at equal
+    communication; writes table.md, table.csv, runs.csv and plots/."""
+    from modfl.core.rundir import atomic_write_text
+    from modfl.reporting.report import build_report, group_by_method, headers, per_run_csv, table_cells, to_csv, \
+        to_markdown
+    from modfl.reporting.runload import find_runs
+
+    runs = find_runs(list(paths))
+    order = None
+    if len(paths) == 1 and (paths[0] / "suite.json").is_file():
+        order = json.loads((paths[0] / "suite.json").read_text()).get("methods")
+    rep = build_report(runs, budget_gb=budget_gb, metric=metric, order=order)
+    if out_dir is None:
+        out_dir = paths[0] / "report" if len(paths) == 1 and not (paths[0] / "config.toml").exists() \
+            else Path("report")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "table.md", to_markdown(rep))
+    atomic_write_text(out_dir / "table.csv", to_csv(rep))
+    atomic_write_text(out_dir / "runs.csv", per_run_csv(runs, rep))
+    written = []
+    if plots:
+        from modfl.reporting.report_plots import write_report_plots
+        written = write_report_plots(group_by_method(runs, order), rep, out_dir / "plots")
+    if as_json:
+        import sys
+        sys.stdout.write(json.dumps({
+            "metric": rep.metric, "splits": rep.splits, "budget_gb": None if rep.budget_bytes is None
+            else rep.budget_bytes / 1e9, "verdict": rep.verdict,
+            "rows": [{"method": r.method, "seeds": r.seeds, "unfinished": r.unfinished,
+                      "splits": {s: {"mean": m, "std": sd} for s, (m, sd) in r.splits.items()},
+                      "gb": {"mean": r.gb[0], "std": r.gb[1]},
+                      "compute_s": {"mean": r.compute_s[0], "std": r.compute_s[1]},
+                      "at_budget": None if r.at_budget is None else {"mean": r.at_budget[0], "std": r.at_budget[1],
+                                                                     "values": r.at_budget_values}}
+                     for r in rep.rows]}) + "\n")
+        return
+    t = Table(title=f"{len(runs)} runs, {rep.metric} (mean ± std over seeds)")
+    for i, h in enumerate(headers(rep)):
+        t.add_column(escape(h), justify="left" if i == 0 else "right")
+    for cells in table_cells(rep):
+        t.add_row(*[escape(c) for c in cells])
+    out.print(t)
+    out.print(escape(rep.verdict[0].upper() + rep.verdict[1:]) + ".", highlight=False)
+    out.print(f"wrote {escape(str(out_dir))}/table.md, table.csv, runs.csv"
+              + (f" and {len(written)} plots in plots/" if written else ""), highlight=False)

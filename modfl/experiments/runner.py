@@ -1,0 +1,294 @@
+"""Running a suite: one `modfl train` subprocess per (method, seed), resumable, with progress and an ETA.
+
+Each run is the command a user would type (`python -m modfl.cli train --config ...`), in its own process, so a crash
+or an out-of-memory kill of one run leaves the others and the suite intact. `modfl train` names its directory
+`<date>-<name>`, so the run is created in `OUT/<method>/.staging-seed<k>/` and moved to `OUT/<method>/seed<k>/` when
+the process ends (finished or not); a resumed run is continued in place with `modfl train --resume`.
+
+States of a planned run, decided from what is on disk:
+  new       nothing there yet                                   -> train
+  done      summary.json present, the config matches, rounds complete (or the run stopped at its budget)  -> skip
+  extend    done, but the suite now asks for more rounds / another eval_every or budget_gb  -> --resume with them
+  resume    config.toml and a checkpoint but no summary.json (it crashed or was killed)    -> --resume
+  restart   config.toml but no checkpoint (killed during its first round)               -> removed, trained anew
+  mismatch  the directory was made with other settings                                 -> refused (one line)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from modfl.core.rundir import atomic_write_text
+from modfl.errors import ConfigError, UserError
+from modfl.experiments.suite import PlannedRun, Suite, config_text
+from modfl.reporting.runload import load_run
+
+# [run] keys `modfl train --resume` may change (modfl.session.RESUME_MUTABLE, minus the transport and device, which do
+# not change what a run computes and are therefore not compared)
+RESUMABLE = ("rounds", "eval_every", "budget_gb")
+_FLAG = {"rounds": "--rounds", "eval_every": "--eval-every", "budget_gb": "--budget-gb"}
+_NOT_COMPARED = {("run", "name"), ("run", "out"), ("run", "device"), ("run", "transport")}
+
+
+@dataclass
+class RunStatus:
+    run: PlannedRun
+    state: str
+    detail: str = ""
+    changes: dict[str, Any] | None = None
+    rounds_before: int = 0      # rounds a resumed run had completed (the ETA counts only the rounds trained now)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return float(a) == float(b)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def config_differences(wanted: dict, stored: dict) -> dict[tuple[str, str], tuple[Any, Any]]:
+    """(section, key) -> (wanted, stored) for every key the suite sets that the run directory's config.toml
+    records differently (keys the suite leaves to modfl's defaults are not compared)."""
+    diff = {}
+    for sec, vals in wanted.items():
+        for k, v in vals.items():
+            if (sec, k) in _NOT_COMPARED or v is None:
+                continue
+            have = stored.get(sec, {}).get(k, None)
+            if have is None and sec == "strategy" and k != "name":
+                continue   # a nullable plugin parameter left unset is omitted from config.toml
+            if not _same(v, have):
+                diff[(sec, k)] = (v, have)
+    return diff
+
+
+def _recover_staging(run: PlannedRun) -> None:
+    """A runner killed while `modfl train` ran leaves the run in staging: move it where it belongs."""
+    st = run.staging
+    if not st.is_dir():
+        return
+    made = [d for d in st.iterdir() if d.is_dir() and (d / "config.toml").exists()]
+    if made and run.run_dir.exists():
+        raise UserError(f"{run.run_dir} and {made[0]} both hold a run of {run.method} seed {run.seed}; "
+                        "remove the one you do not want")
+    if len(made) > 1:
+        raise UserError(f"{st} holds {len(made)} runs; keep the one you want, move it to {run.run_dir}")
+    if made:
+        _move_run(made[0], run.run_dir)
+    shutil.rmtree(st, ignore_errors=True)
+
+
+def _move_run(src: Path, dst: Path) -> None:
+    os.replace(src, dst)
+    sp = dst / "summary.json"
+    if sp.exists():
+        # the summary names the directory the run was written in; keep it pointing at where the run now is
+        s = json.loads(sp.read_text())
+        s["run_dir"] = str(dst)
+        atomic_write_text(sp, json.dumps(s, indent=1))
+
+
+def classify(run: PlannedRun) -> RunStatus:
+    _recover_staging(run)
+    d = run.run_dir
+    if not (d / "config.toml").exists():
+        if d.exists() and any(d.iterdir()):
+            raise UserError(f"{d} exists but is no run directory (no config.toml); remove it or use another --out")
+        return RunStatus(run, "new")
+    rec = load_run(d, run.method, run.seed)
+    diff = config_differences(run.config, rec.config)
+    fixed = {k: v for k, v in diff.items() if not (k[0] == "run" and k[1] in RESUMABLE)}
+    if fixed:
+        (sec, key), (want, have) = next(iter(fixed.items()))
+        return RunStatus(run, "mismatch", f"{d} was made with [{sec}] {key} = {have!r}, the suite asks for {want!r}; "
+                         "remove that directory or give another --out")
+    changes = {k[1]: v[0] for k, v in diff.items()}
+    if not rec.finished:
+        if (d / "checkpoints" / "latest.json").exists():
+            return RunStatus(run, "resume", "unfinished", changes, rounds_done(run))
+        return RunStatus(run, "restart", "killed before its first checkpoint")
+    if changes:
+        return RunStatus(run, "extend", ", ".join(f"{k} -> {v}" for k, v in changes.items()), changes,
+                         rounds_done(run))
+    s = rec.summary or {}
+    if s.get("rounds_completed", 0) < s.get("rounds_planned", 0) and not s.get("stopped"):
+        return RunStatus(run, "resume", "summary shows fewer rounds than planned", {}, rounds_done(run))
+    return RunStatus(run, "done")
+
+
+def train_command(st: RunStatus) -> list[str]:
+    run = st.run
+    base = [sys.executable, "-m", "modfl.cli", "train"]
+    if st.state in ("resume", "extend"):
+        cmd = base + ["--resume", str(run.run_dir)]
+        for k, v in (st.changes or {}).items():
+            cmd += [_FLAG[k], str(v)]
+        return cmd + ["--json"]
+    return base + ["--config", str(run.config_path), "--out", str(run.staging), "--name", run.run_dir.name, "--json"]
+
+
+def rounds_done(run: PlannedRun) -> int:
+    """Completed rounds of a run in progress (its phase lines), wherever it currently lives."""
+    paths = [run.run_dir / "metrics.jsonl"] + sorted(run.staging.glob("*/metrics.jsonl"))
+    for p in paths:
+        if p.exists():
+            try:
+                rounds = {json.loads(ln)["round"] for ln in p.read_text().splitlines()
+                          if ln.strip() and '"type": "phase"' in ln}
+            except (json.JSONDecodeError, KeyError):
+                continue     # a line being written
+            return len(rounds)
+    return 0
+
+
+def planned_rounds(run: PlannedRun) -> int:
+    return int(run.config["run"].get("rounds") or 0)
+
+
+class Eta:
+    """Remaining seconds from the wall time per round of the finished runs: per method where it has finished runs
+    (two-phase rounds cost more than FedAvg's), else the mean over all finished runs."""
+
+    def __init__(self, jobs: int = 1):
+        self.per_method: dict[str, list[float]] = {}
+        self.jobs = max(1, jobs)
+
+    def add(self, method: str, wall_s: float | None, rounds: int) -> None:
+        if wall_s and rounds > 0:
+            self.per_method.setdefault(method, []).append(wall_s / rounds)
+
+    def sec_per_round(self, method: str) -> float | None:
+        if self.per_method.get(method):
+            v = self.per_method[method]
+            return sum(v) / len(v)
+        allv = [x for v in self.per_method.values() for x in v]
+        return sum(allv) / len(allv) if allv else None
+
+    def remaining(self, work: Sequence[tuple[str, int]]) -> float | None:
+        total = 0.0
+        for method, rounds in work:
+            spr = self.sec_per_round(method)
+            if spr is None:
+                return None
+            total += spr * rounds
+        return total / self.jobs
+
+
+def fmt_duration(s: float | None) -> str:
+    if s is None:
+        return "unknown until a run finishes"
+    s = int(round(s))
+    h, rem = divmod(s, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{sec:02d}s"
+
+
+def write_suite_files(suite: Suite, out: Path, runs: Sequence[PlannedRun]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "suite.toml", suite.path.read_text())
+    atomic_write_text(out / "suite.json", json.dumps({
+        "name": suite.name, "source": str(suite.path), "methods": [m.label for m in suite.methods],
+        "seeds": list(suite.seeds)}, indent=1))
+    for r in runs:
+        r.run_dir.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(r.config_path, config_text(r, suite))
+
+
+def validate_configs(runs: Sequence[PlannedRun]) -> None:
+    """Resolve every generated config as `modfl train` will, so a typo fails before hours of training."""
+    from modfl.session import resolve_config
+    for r in runs:
+        try:
+            resolve_config({}, {}, r.config_path)
+        except UserError as e:
+            raise ConfigError(f"method {r.method} seed {r.seed}: {e}") from None
+
+
+@dataclass
+class Outcome:
+    run: PlannedRun
+    state: str          # done (skipped), finished, failed
+    rc: int = 0
+    wall_s: float = 0.0
+    log: Path | None = None
+
+
+def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None = None,
+            on_update: Callable[[dict], None] | None = None, poll_s: float = 1.0) -> list[Outcome]:
+    """Run every status that is not done, `jobs` at a time. on_update gets a progress dict after each poll."""
+    eta = Eta(jobs)
+    outcomes: list[Outcome] = []
+    for st in statuses:
+        if st.state == "done":
+            rec = load_run(st.run.run_dir, st.run.method, st.run.seed)
+            eta.add(st.run.method, rec.wall_s, int((rec.summary or {}).get("rounds_completed") or 0))
+            outcomes.append(Outcome(st.run, "done"))
+    todo = [st for st in statuses if st.state != "done"]
+    bad = [st for st in todo if st.state == "mismatch"]
+    if bad:
+        raise UserError(bad[0].detail)
+    total_rounds = sum(planned_rounds(st.run) for st in statuses)
+    running: list[tuple[RunStatus, subprocess.Popen, float, Any, Path]] = []
+    queue = list(todo)
+    env = dict(os.environ)
+    threads = threads or max(1, (os.cpu_count() or 1) // max(1, jobs))
+    env.setdefault("OMP_NUM_THREADS", str(threads))
+    env.setdefault("MKL_NUM_THREADS", env["OMP_NUM_THREADS"])
+    finished_rounds = sum(planned_rounds(o.run) for o in outcomes)
+    while queue or running:
+        while queue and len(running) < jobs:
+            st = queue.pop(0)
+            if st.state == "restart":
+                shutil.rmtree(st.run.run_dir)
+            st.run.staging.mkdir(parents=True, exist_ok=True)
+            log = st.run.run_dir.parent / f"{st.run.run_dir.name}.log"
+            fh = open(log, "a", encoding="utf-8")
+            fh.write(f"$ {' '.join(train_command(st))}\n")
+            fh.flush()
+            p = subprocess.Popen(train_command(st), stdout=fh, stderr=subprocess.STDOUT, env=env)
+            running.append((st, p, time.perf_counter(), fh, log))
+        still = []
+        for st, p, t0, fh, log in running:
+            rc = p.poll()
+            if rc is None:
+                still.append((st, p, t0, fh, log))
+                continue
+            fh.close()
+            wall = time.perf_counter() - t0
+            made = [d for d in st.run.staging.glob("*") if d.is_dir() and (d / "config.toml").exists()]
+            if made:
+                _move_run(made[0], st.run.run_dir)
+            shutil.rmtree(st.run.staging, ignore_errors=True)
+            ok = rc == 0 and (st.run.run_dir / "summary.json").exists()
+            outcomes.append(Outcome(st.run, "finished" if ok else "failed", rc, wall, log))
+            finished_rounds += planned_rounds(st.run)
+            if ok:
+                rec = load_run(st.run.run_dir, st.run.method, st.run.seed)
+                # only the rounds this process trained count for the ETA (a resumed run did part of its work before)
+                s = rec.summary or {}
+                eta.add(st.run.method, wall, int(s.get("rounds_completed") or 0) - st.rounds_before)
+        running = still
+        if on_update:
+            in_flight = [(st.run, rounds_done(st.run)) for st, *_ in running]
+            done_rounds = finished_rounds + sum(k for _, k in in_flight)
+            left = [(st.run.method, planned_rounds(st.run)) for st in queue]
+            left += [(r.method, max(0, planned_rounds(r) - k)) for r, k in in_flight]
+            on_update({"total_rounds": total_rounds, "done_rounds": min(done_rounds, total_rounds),
+                       "eta_s": eta.remaining(left), "running": [f"{r.method}/seed{r.seed} r{k}/{planned_rounds(r)}"
+                                                                 for r, k in in_flight],
+                       "runs_done": len(outcomes), "runs_total": len(statuses),
+                       "failed": sum(o.state == "failed" for o in outcomes)})
+        if running:
+            time.sleep(poll_s)
+    return outcomes
