@@ -25,6 +25,7 @@ def experiment(
     suite_file: Path = typer.Argument(..., help="suite TOML (suites/cpu.toml, suites/paper.toml, or your own)"),
     out_dir: Optional[Path] = typer.Option(None, "--out", help="suite output directory (default runs/suite-<name>)"),
     only: Optional[list[str]] = typer.Option(None, "--only", help="run only these methods (repeatable, or comma-separated)"),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="run only these of the suite's seeds, e.g. 0,1"),
     sets: Optional[list[str]] = typer.Option(None, "--set", help="override every run's config: SECTION.KEY=VALUE "
                                              "(TOML value; repeatable), e.g. --set run.rounds=1"),
     dry_run: bool = typer.Option(False, "--dry-run", help="show the plan and each run's state; train nothing"),
@@ -40,7 +41,11 @@ def experiment(
     suite = load_suite(suite_file)
     out_dir = out_dir or Path("runs") / f"suite-{suite.name}"
     only_list = [o.strip() for item in only or [] for o in item.split(",") if o.strip()]
-    runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None)
+    try:
+        seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
+    except ValueError:
+        raise UserError(f"--seeds {seeds!r}: give integers separated by commas, e.g. --seeds 0,1") from None
+    runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None, seed_list)
     write_suite_files(suite, out_dir, runs)
     validate_configs(runs)
     statuses = [classify(r) for r in runs]

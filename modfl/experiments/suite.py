@@ -70,10 +70,17 @@ class Suite:
     methods: tuple[Method, ...]
     shared: dict[str, dict[str, Any]]
 
-    def plan(self, out: Path, only: list[str] | None = None, sets: list[str] | None = None) -> list[PlannedRun]:
+    def plan(self, out: Path, only: list[str] | None = None, sets: list[str] | None = None,
+             seeds: list[int] | None = None) -> list[PlannedRun]:
         """One PlannedRun per (method, seed). `sets` ("section.key=value", TOML values) override every method's
-        config last, after the per-method tables (e.g. a one-round smoke test of a long suite)."""
+        config last, after the per-method tables (e.g. a one-round smoke test of a long suite); `seeds` picks a
+        subset of the suite's seeds."""
         forced = parse_sets(sets or [])
+        if seeds:
+            bad = [s for s in seeds if s not in self.seeds]
+            if bad:
+                raise ConfigError(f"--seeds {', '.join(map(str, bad))}: not a seed of suite {self.name} "
+                                  f"(its seeds: {', '.join(map(str, self.seeds))}); add it to the suite's seeds")
         methods = self.methods
         if only:
             known = [m.label for m in methods]
@@ -85,6 +92,8 @@ class Suite:
         runs = []
         for m in methods:
             for s in self.seeds:
+                if seeds and s not in seeds:
+                    continue
                 cfg = run_config(self.shared, m, s)
                 for (sec, key), v in forced.items():
                     cfg[sec][key] = v
