@@ -36,7 +36,10 @@ def plot_metric_vs_comm(groups: dict[str, list[RunRecord]], rep: Report, path: P
     for m, rs in groups.items():
         for i, r in enumerate(rs):
             pts = curve(r, key)
-            if pts:
+            if pts and r.bytes_total == 0:
+                # nothing sent (iso): its final value holds at every budget, a level rather than a curve
+                ax.axhline(pts[-1][1], color=col[m], linestyle=":", alpha=0.8, label=f"{m} (0 GB)" if i == 0 else None)
+            elif pts:
                 ax.plot([b / GB for b, _ in pts], [v for _, v in pts], marker=".", color=col[m], alpha=0.8,
                         label=m if i == 0 else None)
     if rep.budget_bytes is not None:
