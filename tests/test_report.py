@@ -136,7 +136,7 @@ def test_unfinished_runs_torn_lines_staging_and_duplicates(tmp_path):
     make_run(tmp_path / "s" / "t1" / ".staging-seed1" / "20260101-seed1", evals=[(-1, 0, 0, 0, 0, 0)])
     assert [x.path.name for x in find_runs([tmp_path / "s"])] == ["seed0"]
     make_run(tmp_path / "other" / "t1" / "seed0", evals=[(-1, 0, 0, 0, 0, 0)])
-    with pytest.raises(UserError, match="several runs for seed"):
+    with pytest.raises(UserError, match="seed 0 has 2 runs"):
         build_report(find_runs([tmp_path / "s", tmp_path / "other"]))
     with pytest.raises(UserError, match="no config.toml"):
         load_run(tmp_path)

@@ -60,8 +60,9 @@ def group_by_method(runs: Sequence[RunRecord], order: Sequence[str] | None = Non
         seeds = [r.seed for r in groups[m]]
         if len(set(seeds)) != len(seeds):
             dup = sorted({s for s in seeds if seeds.count(s) > 1})
-            raise UserError(f"method {m!r} has several runs for seed(s) {dup}: "
-                            f"{', '.join(str(r.path) for r in groups[m] if r.seed in dup)}; give each run once")
+            paths = [str(r.path) for r in groups[m] if r.seed == dup[0]]
+            raise UserError(f"method {m!r} seed {dup[0]} has {len(paths)} runs ({paths[0]}, {paths[1]}"
+                            f"{', ...' if len(paths) > 2 else ''}); pass one run directory per (method, seed)")
     return {m: rs for m, rs in groups.items() if rs}
 
 
