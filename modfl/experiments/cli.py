@@ -77,7 +77,12 @@ def experiment(
                                    + (f", {info['failed']} failed" if info["failed"] else ""),
                        eta=f"ETA {fmt_duration(info['eta_s'])}  " + escape(", ".join(info["running"])))
 
-        outcomes = execute(statuses, jobs=jobs, threads=threads, on_update=update)
+        try:
+            outcomes = execute(statuses, jobs=jobs, threads=threads, on_update=update)
+        except KeyboardInterrupt:
+            err.print("interrupted; rerun the same command to continue the suite (finished runs are kept, the others "
+                      "resume from their last round)")
+            raise typer.Exit(130)
     failed = [o for o in outcomes if o.state == "failed"]
     ran = [o for o in outcomes if o.state == "finished"]
     out.print(f"{len(ran)} trained, {sum(o.state == 'done' for o in outcomes)} already done, {len(failed)} failed; "

@@ -242,10 +242,29 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
     running: list[tuple[RunStatus, subprocess.Popen, float, Any, Path]] = []
     queue = list(todo)
     env = dict(os.environ)
-    threads = threads or max(1, (os.cpu_count() or 1) // max(1, jobs))
-    env.setdefault("OMP_NUM_THREADS", str(threads))
-    env.setdefault("MKL_NUM_THREADS", env["OMP_NUM_THREADS"])
+    if threads:                      # --threads wins; else an OMP_NUM_THREADS the user set; else cores / jobs
+        env["OMP_NUM_THREADS"] = str(threads)
+    else:
+        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // max(1, jobs))))
+    env["MKL_NUM_THREADS"] = env["OMP_NUM_THREADS"]
     finished_rounds = sum(planned_rounds(o.run) for o in outcomes)
+    try:
+        _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s)
+    except KeyboardInterrupt:
+        # Ctrl-C reaches the children too (same process group) and `modfl train` stops at once; wait for them so no
+        # run is moved while it still writes, then leave the staged runs for the next invocation to move and resume
+        for _, p, _, fh, _ in running:
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.terminate()
+                p.wait()
+            fh.close()
+        raise
+    return outcomes
+
+
+def _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s):
     while queue or running:
         while queue and len(running) < jobs:
             st = queue.pop(0)
@@ -278,7 +297,7 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
                 # only the rounds this process trained count for the ETA (a resumed run did part of its work before)
                 s = rec.summary or {}
                 eta.add(st.run.method, wall, int(s.get("rounds_completed") or 0) - st.rounds_before)
-        running = still
+        running[:] = still
         if on_update:
             in_flight = [(st.run, rounds_done(st.run)) for st, *_ in running]
             done_rounds = finished_rounds + sum(k for _, k in in_flight)
@@ -291,4 +310,3 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
                        "failed": sum(o.state == "failed" for o in outcomes)})
         if running:
             time.sleep(poll_s)
-    return outcomes
