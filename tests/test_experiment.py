@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from modfl.errors import ConfigError, UserError
+from modfl.errors import ConfigError
 from modfl.experiments.runner import classify, execute, train_command, validate_configs, write_suite_files
 from modfl.experiments.suite import load_suite
 
