@@ -24,13 +24,14 @@ from modfl.grasp.reader import list_frames, list_scenes, read_meta
 def build_training_labels(root: str | Path, camera: str = "kinect", scene_ids: Iterable[int] | None = None,
                           overwrite: bool = False, remove_outlier: bool = True,
                           on_scene: Callable[[int], None] | None = None) -> int:
-    """Write missing economic labels (per scene) and graspness (per frame); returns the number of files written."""
+    """Write missing economic labels (per scene), graspness (per frame) and graspnet-baseline tolerance labels (per
+    object of those scenes); returns the number of files written."""
     root = Path(root)
     layout.check_camera(camera)
     ids = list_scenes(root) if scene_ids is None else [int(s) for s in scene_ids]
     if not ids:
         raise DataError(f"{root}: no scenes to label")
-    written = 0
+    written = build_tolerance_labels(root, ids, overwrite)
     for s in ids:
         obj_ids = [int(t) for t in (layout.scene_dir(root, s) / "object_id_list.txt").read_text().split()]
         frames = list_frames(root, s, camera)
@@ -85,4 +86,23 @@ def build_training_labels(root: str | Path, camera: str = "kinect", scene_ids: I
                 written += 1
         if on_scene is not None:
             on_scene(s)
+    return written
+
+
+def build_tolerance_labels(root: str | Path, scene_ids: Iterable[int], overwrite: bool = False) -> int:
+    """Write `tolerance/%03d_tolerance.npy` for every object of the scenes that lacks it; returns the files written."""
+    from modfl.grasp.tolerance import object_tolerance
+
+    root = Path(root)
+    objs: set[int] = set()
+    for s in scene_ids:
+        objs.update(int(t) for t in (layout.scene_dir(root, s) / "object_id_list.txt").read_text().split())
+    written = 0
+    for oid in sorted(objs):
+        path = layout.tolerance_label_path(root, oid)
+        if path.is_file() and not overwrite:
+            continue
+        lab = load_npz(layout.object_label_path(root, oid), {"points": (None, 3), "scores": (None, None, None, None)})
+        save_npy(path, object_tolerance(lab["points"], lab["scores"]))
+        written += 1
     return written

@@ -87,6 +87,11 @@ def collision_label_path(root: Path, scene_id: int) -> Path:
     return Path(root) / "collision_label" / scene_name(scene_id) / "collision_labels.npz"
 
 
+def tolerance_label_path(root: Path, obj_id: int) -> Path:
+    """graspnet-baseline's tolerance labels (`generate_tolerance_label.py`), kept in the root."""
+    return Path(root) / "tolerance" / f"{obj_id:03d}_tolerance.npy"
+
+
 def economic_label_path(root: Path, scene_id: int) -> Path:
     return Path(root) / ECONOMIC_DIR / f"{scene_name(scene_id)}_labels.npz"
 

@@ -31,6 +31,10 @@ camera                   str                             "kinect" or "realsense"
 =======================  =====================  =======  ==================================================
 
 The label keys (graspness_label .. top_view_index_list, object_*) exist only with ``labels=True``.
+With ``label_format="graspnet"`` (graspnet-baseline's loader) the economic keys and graspness are replaced by
+``grasp_points_list`` n x (Np_i,3), ``grasp_offsets_list`` n x (Np_i,300,12,4,3) (angle, depth, width),
+``grasp_labels_list`` n x (Np_i,300,12,4) (μ; ≤ 0 none, 0 where the scene collision label is set) and
+``grasp_tolerance_list`` n x (Np_i,300,12,4) (m, 0 where colliding), views in object template order.
 "Top-view order" is the order of `top_view_index_list`: column j of the rotation/depth/score/width arrays
 is the label for template view ``top_view_index_list[p, j]`` (EconomicGrasp's `generate_economic.py`
 layout; the stored uint8 score is s*10 and width is mm, both truncated, and are scaled back here).
@@ -57,6 +61,10 @@ from modfl.grasp.fileio import load_mat, load_npy, load_npz, load_png
 from modfl.grasp.pointcloud import frame_cloud, sample_indices
 
 NUM_VIEWS = 300
+# "economic": EconomicGrasp's per-scene ranked-view labels + graspness; "graspnet": graspnet-baseline's per-object
+# dense labels (mu, offsets, tolerance) with the scene collisions applied
+LABEL_FORMATS = ("economic", "graspnet")
+GRID = (NUM_VIEWS, 12, 4)
 ECONOMIC_FIELDS: dict[str, tuple | None] = {
     "points": (None, 3),
     "rotations": (None, NUM_VIEWS),
@@ -132,8 +140,13 @@ class GraspNetFrames:
         min_object_points: int = 50,
         seed: int = 0,
         cache_scenes: int = 8,
+        label_format: str = "economic",
     ) -> None:
         self.root = Path(root)
+        if label_format not in LABEL_FORMATS:
+            raise DataError(f"unknown label_format {label_format!r}; use one of {', '.join(LABEL_FORMATS)}")
+        self.label_format = label_format
+        self._objects: OrderedDict[int, dict] = OrderedDict()
         self.camera = layout.check_camera(camera)
         if num_points <= 0:
             raise DataError(f"num_points must be positive, got {num_points}")
@@ -202,7 +215,12 @@ class GraspNetFrames:
         if self.remove_outlier:
             info["camera_poses"] = load_npy(cam / "camera_poses.npy", shape=(None, 4, 4))
             info["cam0_wrt_table"] = load_npy(cam / "cam0_wrt_table.npy", shape=(4, 4))
-        if self.labels:
+        if self.labels and self.label_format == "graspnet":
+            info["object_id_list"] = [int(t) for t in (layout.scene_dir(self.root, scene_id) / "object_id_list.txt")
+                                      .read_text().split()]
+            info["collision_path"] = layout.collision_label_path(self.root, scene_id)
+            info["collision"] = load_npz(info["collision_path"])
+        elif self.labels:
             path = layout.economic_label_path(self.root, scene_id)
             if not path.is_file():
                 raise DataError(f"{path}: missing; build the training labels with `modfl data labels {self.root}` "
@@ -264,7 +282,9 @@ class GraspNetFrames:
             "camera": self.camera,
         }
         poses_list = [meta["poses"][:, :, i].copy() for i in range(meta["cls_indexes"].size)]
-        if self.labels:
+        if self.labels and self.label_format == "graspnet":
+            poses_list = self._graspnet_labels(out, meta, scene, poses_list, rng)
+        elif self.labels:
             if not paths["graspness"].is_file():
                 raise DataError(f"{paths['graspness']}: missing; build the training labels with "
                                 f"`modfl data labels {self.root}` or read without labels (labels=False)")
@@ -314,6 +334,78 @@ class GraspNetFrames:
             kept_poses.append(pose.astype(np.float32))
             for k, n in zip(keys, names):
                 lists[n].append(eco[k][rows])
+        out["object_ids"] = np.asarray(kept_ids, dtype=np.int64)
+        out["object_poses_list"] = kept_poses
+        out.update(lists)
+        return kept_poses
+
+    def _object(self, obj_id: int) -> dict:
+        """graspnet-baseline's per-object labels (points, offsets, mu, tolerance), kept in a small LRU cache."""
+        if obj_id in self._objects:
+            self._objects.move_to_end(obj_id)
+            return self._objects[obj_id]
+        path = layout.object_label_path(self.root, obj_id)
+        lab = load_npz(path, {"points": (None, 3), "offsets": (None, *GRID, 3), "scores": (None, *GRID)})
+        tpath = layout.tolerance_label_path(self.root, obj_id)
+        if not tpath.is_file():
+            raise DataError(f"{tpath}: missing; build the tolerance labels with `modfl data labels {self.root}`")
+        n = lab["points"].shape[0]
+        tol = load_npy(tpath, shape=(n, *GRID))
+        if lab["offsets"].shape[0] != n or lab["scores"].shape[0] != n:
+            raise DataError(f"{path}: offsets/scores rows differ from the {n} points")
+        obj = {"points": lab["points"].astype(np.float32), "offsets": lab["offsets"].astype(np.float32),
+               "scores": lab["scores"].astype(np.float32), "tolerance": tol.astype(np.float32)}
+        self._objects[obj_id] = obj
+        while len(self._objects) > 4 * self._cache_size:
+            self._objects.popitem(last=False)
+        return obj
+
+    def _graspnet_labels(self, out: dict, meta: dict, scene: dict, poses_list: list[np.ndarray],
+                         rng: np.random.Generator) -> list[np.ndarray]:
+        """graspnet-baseline `get_data_label`: per kept object its label points, offsets, mu and tolerance, with the
+        scene collisions zeroing mu and tolerance, after the visibility filter and a random subset of
+        min(max(Np/4, 300), Np) points."""
+        from scipy.spatial import cKDTree
+
+        cls = meta["cls_indexes"]
+        index_of = {oid: i for i, oid in enumerate(scene["object_id_list"])}
+        seg_s, pts = out["seg"], out["point_clouds"]
+        lists: dict[str, list] = {k: [] for k in ("grasp_points_list", "grasp_offsets_list", "grasp_labels_list",
+                                                 "grasp_tolerance_list")}
+        kept_ids, kept_poses = [], []
+        for j in range(cls.size):
+            oid = int(cls[j]) - 1
+            visible = pts[seg_s == cls[j]]
+            if visible.shape[0] < self.min_object_points:
+                continue
+            if oid not in index_of:
+                raise DataError(f"{scene['collision_path']}: object {oid} of the frame's meta is not in the scene's "
+                                f"object_id_list.txt")
+            obj = self._object(oid)
+            key = f"arr_{index_of[oid]}"
+            collision = scene["collision"].get(key)
+            if collision is None or collision.shape != obj["scores"].shape:
+                raise DataError(f"{scene['collision_path']}: {key} missing or not shaped like object {oid}'s scores "
+                                f"{obj['scores'].shape}")
+            pose = poses_list[j]
+            rows = np.arange(obj["points"].shape[0])
+            if self.remove_invisible:
+                cam_pts = obj["points"] @ pose[:, :3].T + pose[:, 3]
+                dist, _ = cKDTree(visible).query(cam_pts, k=1, distance_upper_bound=self.visible_radius * 1.0001)
+                rows = rows[dist <= self.visible_radius]
+            k = min(max(rows.size // 4, 300), rows.size)
+            rows = np.sort(rng.choice(rows, size=k, replace=False)) if k < rows.size else rows
+            col = collision[rows]
+            scores = obj["scores"][rows]
+            scores[col] = 0
+            tol = obj["tolerance"][rows]
+            tol[col] = 0
+            kept_ids.append(oid)
+            kept_poses.append(pose.astype(np.float32))
+            lists["grasp_points_list"].append(obj["points"][rows])
+            lists["grasp_offsets_list"].append(obj["offsets"][rows])
+            lists["grasp_labels_list"].append(scores)
+            lists["grasp_tolerance_list"].append(tol)
         out["object_ids"] = np.asarray(kept_ids, dtype=np.int64)
         out["object_poses_list"] = kept_poses
         out.update(lists)

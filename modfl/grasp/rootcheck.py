@@ -225,7 +225,36 @@ def _check_object(root: Path, oid: int, rep: RootReport) -> int:
             P(f"{path}: member {k!r} missing")
         elif not _shape_ok(h[k][0], shape) or h[k][0][0] != n:
             P(f"{path}: member {k!r} has shape {h[k][0]}, expected ({n},{','.join(str(x) for x in shape[1:])})")
+    _check_tolerance(root, oid, n, rep)
     return n
+
+
+def npy_header(path: Path) -> tuple[tuple, np.dtype]:
+    """Shape and dtype of a .npy file from its header (no data read)."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(f)
+        return tuple(shape), dtype
+
+
+def _check_tolerance(root: Path, oid: int, n: int, rep: RootReport) -> None:
+    """graspnet-baseline's tolerance labels: optional (only that model trains on them), but malformed is a problem."""
+    path = layout.tolerance_label_path(root, oid)
+    if not path.is_file():
+        rep.warnings.append(f"{path}: missing; graspnet-baseline training needs it; build it with `modfl data labels ROOT`")
+        return
+    try:
+        shape, dtype = npy_header(path)
+        size = path.stat().st_size
+    except (ValueError, OSError, EOFError) as exc:
+        rep.problems.append(f"{path}: unreadable or corrupt ({exc})")
+        return
+    if not _shape_ok(shape, (n if n >= 0 else None, 300, 12, 4)) or dtype.kind != "f":
+        rep.problems.append(f"{path}: has shape {shape} {dtype}, expected ({n},300,12,4) float like "
+                            f"grasp_label/{oid:03d}_labels.npz")
+    elif size < int(np.prod(shape)) * dtype.itemsize:
+        rep.problems.append(f"{path}: truncated ({size} bytes for a {shape} {dtype} array)")
 
 
 def _check_collision(root: Path, s: int, ids: list[int], label_np: dict[int, int], rep: RootReport) -> None:

@@ -71,6 +71,8 @@ class GPDTask(Task):
         self.camera = camera
         self.num_points = num_points or int(hints.get("num_points", 20000))
         self._collate = hints.get("collate")
+        # which training labels the model reads (the reader's label_format; EconomicGrasp's unless the model says)
+        self.label_format = str(hints.get("label_format", "economic"))
         self.eval_frames = eval_frames
         if data_root:
             self.root = Path(data_root)
@@ -86,7 +88,8 @@ class GPDTask(Task):
         mix = scene_family_mix(self.root, train_ids) if partition == "family" else None
         self.client_scenes = partition_scenes(train_ids, num_clients, k, mode=partition, seed=seed, family_mix=mix)
         self._clients = [PhaseSeededFrames(GraspNetFrames(self.root, scene_ids=sc, camera=camera,
-                                                          num_points=self.num_points, augment=augment, seed=seed + c))
+                                                          num_points=self.num_points, augment=augment, seed=seed + c,
+                                                          label_format=self.label_format))
                          for c, sc in enumerate(self.client_scenes)]
         self._eval_sets: dict[str, GraspNetFrames] = {}
         self._loader = SceneLoader(self.root, camera)

@@ -25,7 +25,7 @@ from modfl.grasp import layout
 from modfl.grasp.fileio import annotation_xml, atomic_write_bytes, load_npz, save_mat, save_npy, save_npz, save_png
 from modfl.grasp.pointcloud import frame_cloud
 
-GENERATOR_VERSION = 5
+GENERATOR_VERSION = 6  # 6: tolerance/%03d_tolerance.npy (graspnet-baseline)
 SPLIT_START = {"train": 0, "test_seen": 100, "test_similar": 130, "test_novel": 160}
 SPLIT_CAP = {"train": 100, "test_seen": 30, "test_similar": 30, "test_novel": 30}
 
@@ -138,7 +138,7 @@ def _dense_samples(p: SynthParams, obj) -> tuple[np.ndarray, np.ndarray]:
 
 
 def object_stage(p: SynthParams, root: Path, obj_id: int) -> None:
-    """Write models/%03d/* and grasp_label/%03d_labels.npz for one library object."""
+    """Write models/%03d/*, grasp_label/%03d_labels.npz and tolerance/%03d_tolerance.npy for one library object."""
     from modfl.grasp.forceclosure import make_raycasting_scene
     from modfl.grasp.synth.labels import antipodal_labels, grasp_rotations, gripper_collisions
     from modfl.grasp.synth.library import farthest_points, voxel_downsample
@@ -170,6 +170,9 @@ def object_stage(p: SynthParams, root: Path, obj_id: int) -> None:
     offsets[..., 2] = width
     save_npz(layout.object_label_path(root, obj_id),
              {"points": pts.astype(np.float32), "offsets": offsets, "collision": selfcol, "scores": mu.astype(np.float32)})
+    from modfl.grasp.tolerance import object_tolerance
+
+    save_npy(layout.tolerance_label_path(root, obj_id), object_tolerance(pts.astype(np.float32), mu.astype(np.float32)))
 
 
 def _sample_label_candidates(p: SynthParams, obj):

@@ -55,7 +55,7 @@ class GraspNet(nn.Module):
                  sa_radii: Sequence[float] = (0.04, 0.1, 0.2, 0.3), sa_nsamples: Sequence[int] = (64, 32, 16, 16),
                  num_view: int = 300, num_angle: int = 12, num_depth: int = 4, crop_nsample: int = 64,
                  cylinder_radius: float = 0.05, hmin: float = -0.02,
-                 hmax_list: Sequence[float] = (0.01, 0.02, 0.03, 0.04)):
+                 hmax_list: Sequence[float] = (0.01, 0.02, 0.03, 0.04), bn_momentum: float = 0.1):
         super().__init__()
         if len(hmax_list) != num_depth:
             raise UserError(f"hmax_list has {len(hmax_list)} entries but num_depth is {num_depth}; give one per depth")
@@ -64,13 +64,18 @@ class GraspNet(nn.Module):
         self.config = dict(num_points=num_points, sa_npoints=tuple(sa_npoints), sa_radii=tuple(sa_radii),
                            sa_nsamples=tuple(sa_nsamples), num_view=num_view, num_angle=num_angle,
                            num_depth=num_depth, crop_nsample=crop_nsample, cylinder_radius=cylinder_radius,
-                           hmin=hmin, hmax_list=tuple(hmax_list))
+                           hmin=hmin, hmax_list=tuple(hmax_list), bn_momentum=bn_momentum)
         self.num_points, self.num_view = int(num_points), int(num_view)
         self.num_angle, self.num_depth = int(num_angle), int(num_depth)
         self.num_seeds = int(sa_npoints[1])
         self.view_estimator = _Stage1(sa_npoints, sa_radii, sa_nsamples, num_view)
         self.grasp_generator = _Stage2(num_angle, num_depth, crop_nsample, cylinder_radius, hmin, hmax_list)
         self.register_buffer("template_views", grasp_views(num_view), persistent=False)
+        # upstream's train.py starts every BN at momentum 0.5 and halves it every 2 epochs (floor 0.001); modfl's
+        # trainer has no BN schedule, so the momentum is a constant knob (torch's 0.1 by default)
+        for mod in self.modules():
+            if isinstance(mod, nn.modules.batchnorm._BatchNorm):
+                mod.momentum = float(bn_momentum)
 
     # -- modfl model contract ---------------------------------------------------------------------------------------
     def partition(self) -> ModulePartition:

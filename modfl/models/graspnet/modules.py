@@ -1,5 +1,9 @@
 """graspnet-baseline's heads: ApproachNet (`view_estimator.vpmodule`), CloudCrop (`grasp_generator.crop`),
-OperationNet and ToleranceNet, with the official parameter names and shapes."""
+OperationNet and ToleranceNet, with the official parameter names and shapes.
+
+The kernel-1 convolutions run as matmuls on channel-major columns (C, R) (`pointnet2.conv_cols` / `bn_cols`): the
+same arithmetic and BatchNorm statistics as upstream's Conv1d + BatchNorm1d, several times faster on CPU.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +12,9 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from modfl.models.ops import cylinder_query_multi, group_points
+from modfl.models.ops import cylinder_query_multi
 
-from .pointnet2 import SharedMLP
+from .pointnet2 import SharedMLP, bn_cols, conv_cols
 
 
 class ApproachNet(nn.Module):
@@ -26,17 +30,19 @@ class ApproachNet(nn.Module):
         self.bn2 = nn.BatchNorm1d(2 + self.num_view)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.relu(self.bn1(self.conv1(features)))
-        x = torch.relu(self.bn2(self.conv2(x)))
-        x = self.conv3(x)
-        return x[:, 0:2], x[:, 2:].transpose(1, 2).contiguous()   # (B, 2, Ns), (B, Ns, V)
+        b, c, ns = features.shape
+        x = features.transpose(0, 1).reshape(c, b * ns)
+        x = torch.relu(bn_cols(self.bn1, conv_cols(self.conv1, x)))
+        x = torch.relu(bn_cols(self.bn2, conv_cols(self.conv2, x)))
+        x = conv_cols(self.conv3, x).view(-1, b, ns).transpose(0, 1)           # (B, 2+V, Ns)
+        return x[:, 0:2].contiguous(), x[:, 2:].transpose(1, 2).contiguous()    # (B, 2, Ns), (B, Ns, V)
 
 
 class CloudCrop(nn.Module):
     """Cylinder grouping around each seed in its gripper frame, one cylinder per depth (hmax), then a shared MLP.
 
     The grouped points are centred and rotated into the gripper frame (not radius-normalised); the four depths are
-    stacked seed-major (B, 3, Ns*D, K), so the output is (B, 256, Ns, D) as upstream.
+    stacked seed-major (Ns*D groups of K points), so the output is (B, 256, Ns, D) as upstream.
     """
 
     def __init__(self, nsample: int = 64, cylinder_radius: float = 0.05, hmin: float = -0.02,
@@ -48,16 +54,15 @@ class CloudCrop(nn.Module):
 
     def forward(self, seed_xyz: torch.Tensor, pointcloud: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
         b, ns, _ = seed_xyz.shape
-        d = len(self.hmax_list)
-        idx = cylinder_query_multi(pointcloud, seed_xyz, rot, self.radius, self.hmin, self.hmax_list, self.nsample)
-        idx = idx.reshape(b, ns * d, self.nsample)                                   # seed-major, depth-minor
-        grouped = group_points(pointcloud.transpose(1, 2), idx)                      # (B, 3, Ns*D, K)
-        centre = seed_xyz.repeat_interleave(d, dim=1).transpose(1, 2).unsqueeze(-1)  # (B, 3, Ns*D, 1)
-        local = (grouped - centre).permute(0, 2, 3, 1)                               # (B, Ns*D, K, 3)
+        d, k = len(self.hmax_list), self.nsample
+        idx = cylinder_query_multi(pointcloud, seed_xyz, rot, self.radius, self.hmin, self.hmax_list, k)
+        idx = idx.reshape(b, ns * d * k, 1).expand(-1, -1, 3)                        # seed-major, depth-minor
+        grouped = torch.gather(pointcloud, 1, idx).view(b, ns * d, k, 3)
+        centre = seed_xyz.repeat_interleave(d, dim=1).unsqueeze(2)                   # (B, Ns*D, 1, 3)
         r = rot.repeat_interleave(d, dim=1)                                          # (B, Ns*D, 3, 3)
-        local = torch.matmul(local, r).permute(0, 3, 1, 2)                           # row vector @ R = R^T (p - c)
-        feats = self.mlps(local.contiguous()).max(dim=-1).values                    # (B, 256, Ns*D)
-        return feats.view(b, -1, ns, d)
+        local = torch.matmul(grouped - centre, r)                                    # row vector @ R = R^T (p - c)
+        feats = self.mlps(local.permute(3, 0, 1, 2)).max(dim=-1).values             # (256, B, Ns*D)
+        return feats.view(-1, b, ns, d).transpose(0, 1)                              # (B, 256, Ns, D)
 
 
 class _Trunk(nn.Module):
@@ -70,11 +75,12 @@ class _Trunk(nn.Module):
         self.bn2 = nn.BatchNorm1d(hidden)
 
     def run(self, vp_features: torch.Tensor) -> torch.Tensor:
+        """(B, 256, Ns, D) -> (B, C_out, Ns, D)."""
         b, c, ns, d = vp_features.shape
-        x = vp_features.reshape(b, c, ns * d)
-        x = torch.relu(self.bn1(self.conv1(x)))
-        x = torch.relu(self.bn2(self.conv2(x)))
-        return self.conv3(x).view(b, -1, ns, d)
+        x = vp_features.transpose(0, 1).reshape(c, b * ns * d)
+        x = torch.relu(bn_cols(self.bn1, conv_cols(self.conv1, x)))
+        x = torch.relu(bn_cols(self.bn2, conv_cols(self.conv2, x)))
+        return conv_cols(self.conv3, x).view(-1, b, ns, d).transpose(0, 1)
 
 
 class OperationNet(_Trunk):

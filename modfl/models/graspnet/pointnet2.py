@@ -12,8 +12,23 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from modfl.models.ops import (ball_query, furthest_point_sample, group_points, inverse_distance_weights,
-                              three_interpolate, three_nn)
+from modfl.models.ops import ball_query, furthest_point_sample, inverse_distance_weights, three_interpolate, three_nn
+
+
+def bn_cols(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> torch.Tensor:
+    """BatchNorm `bn` on channel-major columns (C, R): viewed as one (1, C, R[, 1]) sample, so the statistics (over
+    everything but the channel) and the running-stat bookkeeping are the module's own, equal to upstream's over
+    (B, C, H, W). On CPU this layout runs the fast contiguous kernels; (R, C) rows are several times slower."""
+    shape = (1, x.shape[0], x.shape[1], 1) if isinstance(bn, nn.BatchNorm2d) else (1, x.shape[0], x.shape[1])
+    return bn(x.view(shape)).view(x.shape)
+
+
+def conv_cols(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A 1x1 Conv1d/Conv2d applied to (C_in, R) columns as one matmul (faster than the convolution on CPU)."""
+    w = conv.weight.view(conv.out_channels, conv.in_channels)
+    if conv.bias is None:
+        return w @ x
+    return torch.addmm(conv.bias.unsqueeze(1), w, x)
 
 
 class _BNWrap(nn.Module):
@@ -36,12 +51,15 @@ class _ConvBNReLU(nn.Module):
         nn.init.kaiming_normal_(self.conv.weight)  # pointnet2's default init for these convs
         self.bn = _BNWrap(cout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.bn(self.conv(x)))
+    def cols(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(bn_cols(self.bn.bn, conv_cols(self.conv, x)))
 
 
 class SharedMLP(nn.Module):
-    """1x1 Conv2d + BN + ReLU per consecutive pair of `widths`, as modules `layer0`, `layer1`, ..."""
+    """1x1 Conv2d + BN + ReLU per consecutive pair of `widths`, as modules `layer0`, `layer1`, ...
+
+    Computed on channel-major tensors: `forward` takes (C, ...) and returns (C_out, ...).
+    """
 
     def __init__(self, widths: Sequence[int]):
         super().__init__()
@@ -49,9 +67,18 @@ class SharedMLP(nn.Module):
             self.add_module(f"layer{i}", _ConvBNReLU(int(widths[i]), int(widths[i + 1])))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        rest = x.shape[1:]
+        y = x.reshape(x.shape[0], -1)
         for layer in self.children():
-            x = layer(x)
-        return x
+            y = layer.cols(y)
+        return y.view(y.shape[0], *rest)
+
+
+def group_cm(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, C, N) values, (B, M, K) indices -> (C, B, M, K), channel-major (the layout the shared MLP runs in)."""
+    b, c, _ = values.shape
+    _, m, k = idx.shape
+    return torch.gather(values.transpose(0, 1), 2, idx.reshape(1, b, m * k).expand(c, b, m * k)).view(c, b, m, k)
 
 
 class SAModule(nn.Module):
@@ -71,12 +98,12 @@ class SAModule(nn.Module):
         inds = furthest_point_sample(xyz, self.npoint)                      # (B, M)
         new_xyz = torch.gather(xyz, 1, inds.unsqueeze(-1).expand(-1, -1, 3))
         idx = ball_query(xyz, new_xyz, self.radius, self.nsample)           # (B, M, K)
-        grouped = group_points(xyz.transpose(1, 2), idx) - new_xyz.transpose(1, 2).unsqueeze(-1)
+        grouped = group_cm(xyz.transpose(1, 2), idx) - new_xyz.permute(2, 0, 1).unsqueeze(-1)   # (3, B, M, K)
         grouped = grouped / self.radius                                     # normalize_xyz=True
         if features is not None:
-            grouped = torch.cat([grouped, group_points(features, idx)], dim=1)
-        new_features = self.mlp_module(grouped).max(dim=-1).values         # (B, C, M)
-        return new_xyz, new_features, inds
+            grouped = torch.cat([grouped, group_cm(features, idx)], dim=0)  # xyz channels first, as upstream
+        new_features = self.mlp_module(grouped).max(dim=-1).values         # (C, B, M)
+        return new_xyz, new_features.transpose(0, 1).contiguous(), inds
 
 
 class FPModule(nn.Module):
@@ -90,8 +117,8 @@ class FPModule(nn.Module):
                 known_feats: torch.Tensor) -> torch.Tensor:
         dist, idx = three_nn(unknown, known)
         interp = three_interpolate(known_feats, idx, inverse_distance_weights(dist))
-        x = torch.cat([interp, unknown_feats], dim=1).unsqueeze(-1)
-        return self.mlp(x).squeeze(-1)
+        x = torch.cat([interp, unknown_feats], dim=1).transpose(0, 1)      # (C, B, n)
+        return self.mlp(x).transpose(0, 1).contiguous()
 
 
 class Pointnet2Backbone(nn.Module):

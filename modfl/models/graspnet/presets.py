@@ -18,6 +18,7 @@ _COMMON = dict(
     crop_nsample=64,
     sa_radii=(0.04, 0.1, 0.2, 0.3),
     sa_nsamples=(64, 32, 16, 16),
+    bn_momentum=0.1,
 )
 
 PRESETS: dict[str, dict] = {
