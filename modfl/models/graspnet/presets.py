@@ -18,10 +18,12 @@ _COMMON = dict(
     crop_nsample=64,
     sa_radii=(0.04, 0.1, 0.2, 0.3),
     sa_nsamples=(64, 32, 16, 16),
-    bn_momentum=0.1,
+    # upstream's BN momentum during its first two epochs (train.py halves it every 2 epochs); a constant here
+    bn_momentum=0.5,
 )
 
 PRESETS: dict[str, dict] = {
     "official": dict(_COMMON, num_points=20000, sa_npoints=(2048, 1024, 512, 256)),
-    "tiny": dict(_COMMON, num_points=10000, sa_npoints=(1024, 256, 128, 64)),
+    # 5000 points, 256 seeds, 32 points per crop cylinder (the widths, and so the parameters, are unchanged)
+    "tiny": dict(_COMMON, num_points=5000, sa_npoints=(1024, 256, 128, 64), crop_nsample=32),
 }
