@@ -181,23 +181,32 @@ def test_reader_graspnet_labels_apply_scene_collisions(ci_root):
 
 
 def test_overfit_one_scene_loss_falls_and_ap_rises(ci_root):
+    """20 Adam steps on one frame (the tiny preset at 4096 points, 16 points per crop cylinder): the loss halves and
+    the frame's GraspNet AP rises from the untrained model's."""
     from modfl.grasp.eval import SceneLoader, evaluate_frame
     from modfl.grasp.reader import GraspNetFrames
 
-    ds = GraspNetFrames(ci_root, split="train", num_points=2048, label_format="graspnet", augment=False)
+    ds = GraspNetFrames(ci_root, split="train", num_points=4096, label_format="graspnet", augment=False)
     sample = ds[0]
     batch = collate([sample])
     frame = SceneLoader(ci_root, "kinect").frame(int(sample["scene_id"]), int(sample["ann_id"]))
-    model = small_model(num_points=2048, sa_npoints=(512, 128, 64, 32), crop_nsample=16)
+    torch.manual_seed(0)
+    model = build_model("tiny", num_points=4096, crop_nsample=16)
 
     def ap():
+        # the weights move every step, so the BN running statistics lag them; refresh them on the frame (3 passes
+        # at momentum 0.5 leave 1/8 of the old statistics) before scoring, for the untrained and the trained model
+        model.train()
+        with torch.no_grad():
+            for _ in range(3):
+                model.forward({"point_clouds": batch["point_clouds"]}, with_labels=False)
         return 100 * evaluate_frame(model.predict({"point_clouds": batch["point_clouds"]})[0], frame,
                                     top_k=50, contacts="sdf").precision.mean()
 
     before = ap()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(20):
         model.train()
         loss, _ = model.training_loss(batch)
         opt.zero_grad()
