@@ -217,3 +217,16 @@ def test_overfit_one_scene_loss_falls_and_ap_rises(ci_root):
     assert all(np.isfinite(losses))
     assert np.mean(losses[-3:]) < 0.5 * losses[0], losses
     assert after > before, (before, after)
+
+
+def test_model_contract_on_the_gpd_task(ci_root):
+    """modfl.testing's model checks on a real gpd-task batch: gradients reach all five modules, frozen modules stay
+    bitwise unchanged in a partial phase."""
+    from modfl.grasp.task import GPDTask
+    from modfl.testing.model_checks import check_frozen_modules_unchanged, check_model
+
+    model = small_model(num_points=2048, sa_npoints=(512, 128, 64, 32))
+    task = GPDTask(1, 0, data_root=str(ci_root), batch_size=1, augment=False,
+                   hints={"num_points": 2048, "label_format": "graspnet", "collate": collate})
+    check_model(model, task)
+    check_frozen_modules_unchanged(model, task, modules=["crop", "tolerance"])
