@@ -60,7 +60,8 @@ class ToyTask(Task):
         return {"accuracy": acc, "mse": mse}
 
 
-def build(num_clients: int, seed: int, **knobs) -> ToyTask:
+def build(num_clients: int, seed: int, hints: dict | None = None, **knobs) -> ToyTask:
+    # the session passes the model's hints to any factory taking **knobs; the toy task needs none of them
     return ToyTask(num_clients, seed, **{k: v for k, v in knobs.items() if v is not None})
 
 
