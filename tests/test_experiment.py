@@ -260,7 +260,8 @@ def test_paper_suite_one_round_smoke(tmp_path, ci_root):
     assert t1.config["model"]["preset"] == "paper" and t1.config["task"]["top_k"] == 10
     from modfl.core import plugins
     model = plugins.load("models", "economicgrasp").factory("paper")
-    sizes = {row["module"]: row["bytes"] for row in model.partition().sizes(model.state_dict())}
+    sizes = {row["module"]: row["bytes"] for row in
+             model.partition().sizes(model.state_dict(), [n for n, _ in model.named_parameters()])}
     w = sum(sizes.values())
     assert w == 12_789_128               # n|w|(2R+1) = 10.487 GB at n = R = 20: the paper's t1 column
     n, R = 2, 1

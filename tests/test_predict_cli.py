@@ -107,7 +107,7 @@ def test_grasps_are_the_evaluations_predictions_and_score_its_ap(round_trip, run
     raw = model.predict({"point_clouds": torch.as_tensor(sample["point_clouds"])[None]})[0]
     np.testing.assert_array_equal(grasps, raw[grasp_nms(raw)])
 
-    ev = run("eval", run_dir, "--split", "similar", "--max-frames", "1", "--json", "-", "--quiet")
+    ev = run("eval", run_dir, "--split", "similar", "--max-frames", "1", "--json", "--quiet")
     assert ev.returncode == 0, ev.stderr
     report = json.loads(ev.stdout)
     assert report["frames_scored"] == 1 and report["scenes"][0]["scene_id"] == SCENE
