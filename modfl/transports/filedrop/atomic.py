@@ -13,6 +13,8 @@ import os
 import secrets
 from pathlib import Path
 
+from modfl.transports.filedrop.faults import kill_point
+
 TEMP_PREFIX = "."
 TEMP_SUFFIX = ".tmp"
 
@@ -61,6 +63,7 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview, *, mode: int 
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        kill_point(f"write:{path}")
         if overwrite:
             os.replace(tmp, path)
         else:
@@ -84,3 +87,4 @@ def atomic_write(path: Path, data: bytes | bytearray | memoryview, *, mode: int 
             pass
         raise
     fsync_dir(path.parent)
+    kill_point(f"wrote:{path}")

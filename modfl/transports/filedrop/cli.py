@@ -176,39 +176,83 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
     if not quiet:
         out.print(f"{report['client']}: trained {len(report['trained'])} phase(s), applied "
                   f"{len(report['applied'])} broadcast(s)" +
+                  (f", caught up on {len(report['skipped'])} phase(s) closed without it" if report["skipped"] else "") +
                   (f"; waiting for {report['waiting']}" if report["waiting"] else ""))
+
+
+def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
+    """(round, phase, name, state, {client: cell}) of the last `limit` published phases, oldest first.
+
+    Read with `peek` (structure only, no signature check): the table informs the operator, the server itself never
+    trusts it. A phase's state comes from its broadcast (closed) and the server's closure record (closed at the deadline);
+    a client's cell from its outbox and the broadcast's participants."""
+    from modfl.transports.filedrop.client import _events
+    from modfl.transports.filedrop.message import Incomplete, Rejected, peek
+    rows = []
+    for r, p in _events(layout)[-limit:]:
+        try:
+            wmeta = peek(layout.work_path(r, p))
+            asked = set(json.loads(wmeta["body"]).get("clients", []))
+            name = wmeta.get("phase_name", "")
+        except (Incomplete, Rejected, ValueError, KeyError):
+            asked, name = set(st.clients), "?"
+        try:
+            participants = set(json.loads(peek(layout.broadcast_path(r, p))["body"]).get("participants", asked))
+            closed = True
+        except (Incomplete, Rejected, ValueError, KeyError):
+            participants, closed = set(), False
+        closure = Path(home) / "state" / "closures" / f"r{r:04d}-p{p}.json"
+        state = ("closed at deadline" if closure.exists() else "closed") if closed else "open"
+        cells = {}
+        for cid in sorted(st.clients):
+            sent = layout.update_path(cid, r, p).exists()
+            if cid not in asked:
+                cells[cid] = "-"
+            elif closed:
+                cells[cid] = ("accepted" if cid in participants else
+                              "[yellow]late, ignored[/]" if sent else "[yellow]absent[/]")
+            else:
+                cells[cid] = "submitted" if sent else "[yellow]waiting[/]"
+        rows.append((r, p, name, state, cells))
+    return rows
 
 
 @app.command()
 def status(home: Path = typer.Argument(..., help="server home")) -> None:
     """Round and phase in progress, who submitted, who is late, and what was quarantined and why."""
-    from modfl.transports.filedrop.client import _events
+    from modfl.core.rundir import load_toml
     from modfl.transports.filedrop.enrolment import load_server_state
     from modfl.transports.filedrop.layout import DropLayout
     from modfl.transports.filedrop.quarantine import list_quarantine
     info = _home(home)
     st = load_server_state(Path(home) / "state")
     layout = DropLayout(Path(info["drop"]))
-    events = _events(layout)
-    t = Table(title=f"federation {st.federation}")
-    for c in ("round", "phase", "state", *sorted(st.clients)):
-        t.add_column(c)
-    for r, p in events[-6:]:
-        closed = layout.broadcast_path(r, p).exists()
-        cells = []
-        for name in sorted(st.clients):
-            up = layout.update_path(name, r, p).exists()
-            cells.append("submitted" if up else ("absent" if closed else "[yellow]late[/]"))
-        t.add_row(str(r), str(p), "closed" if closed else "open", *cells)
-    out.print(t if events else "no phase published yet (run modfl drop serve)")
+    rounds = load_toml(Path(home) / "config.toml")["run"]["rounds"]
+    latest = Path(home) / "run" / "checkpoints" / "latest.json"
+    done = json.loads(latest.read_text())["next_round"] if latest.exists() else 0
+    finished = (Path(home) / "run" / "summary.json").exists()
+    out.print(f"federation {st.federation}: {done} of {rounds} round(s) complete" + (", finished" if finished else "")
+              + f"; drop {layout.root}")
+    rows = _phase_rows(Path(home), layout, st)
+    if rows:
+        t = Table(title="phases (latest last)")
+        for c in ("round", "phase", "name", "state", *sorted(st.clients)):
+            t.add_column(c)
+        for r, p, name, state, cells in rows:
+            t.add_row(str(r), str(p), escape(name), state, *(cells[c] for c in sorted(st.clients)))
+        out.print(t)
+    else:
+        out.print("no phase published yet (run modfl drop serve)")
     q = list_quarantine(layout)
     if q:
         qt = Table(title="quarantine")
-        for c in ("file", "reason"):
+        for c in ("file", "found at", "reason"):
             qt.add_column(c)
         for e in q:
-            qt.add_row(escape(str(getattr(e, "name", e))), escape(str(getattr(e, "reason", ""))))
+            qt.add_row(escape(e.name), escape(e.file), escape(e.reason))
         out.print(qt)
+    else:
+        out.print("quarantine: empty")
 
 
 PLUGIN = CommandSpec(name="drop", description="file-drop federation between offline robots", typer_app=app)

@@ -119,7 +119,7 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
         raise UserError(f"this client holds {node.num_samples} samples but enrolled with {bundle.samples}; the server "
                         "would refuse its updates (re-enrol with the right --samples)")
     handled = set(done)
-    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "waiting": None}
+    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [], "waiting": None}
     me, fed = bundle.client, bundle.federation
 
     def save() -> None:
@@ -140,7 +140,15 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
                 # never train on what the server did not sign; the server (or an operator) must fix the drop
                 raise UserError(f"{wpath}: refused ({e.reason}); not training on it") from None
             body = work.body
-            if me in body["clients"]:
+            closed = me in body["clients"] and _closed(layout, bundle, r, p)
+            if closed:
+                # the phase closed without this client (it was offline past the deadline): an update now would be
+                # ignored, so do not spend the robot's time on it; the download still matters (later phases build on
+                # it, e.g. the partial phase's w^(r+1/2)), and the broadcast applied next brings the client back in step
+                node.receive({k: v.clone() for k, v in work.tensors.items()})
+                report["skipped"].append(tag)
+                log(f"{me}: round {r} phase {p} closed without this client; caught up without training")
+            elif me in body["clients"]:
                 w = PhaseWork(r, p, work.phase_name, (node.client_id,), {k: v.clone() for k, v in work.tensors.items()},
                               tuple(body["train_modules"]),
                               None if body["train_keys"] is None else tuple(body["train_keys"]),
@@ -183,6 +191,17 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
             save()
             (state_dir / "sent" / f"{tag}.update.safetensors").unlink(missing_ok=True)
     return report
+
+
+def _closed(layout: DropLayout, bundle: Bundle, r: int, p: int) -> bool:
+    """Whether the server has closed phase (r, p): its signed broadcast is there (a damaged one is refused later)."""
+    try:
+        open_message(layout.broadcast_path(r, p), bundle.server_key,
+                     {"federation": bundle.federation, "kind": "broadcast", "sender": SERVER, "round": r, "phase": p,
+                      "base": None})
+    except (Incomplete, Rejected):
+        return False
+    return True
 
 
 def _publish_update(layout: DropLayout, me: str, r: int, p: int, data: bytes) -> bool:

@@ -25,6 +25,7 @@ from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
 from modfl.transports.filedrop.atomic import atomic_write
 from modfl.transports.filedrop.enrolment import ServerState
+from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
 from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, publish,
                                                spec_of, tensors_digest)
@@ -125,7 +126,11 @@ class FileDropTransport(Transport):
         closure = self._closure_path(r, p)
         wanted = list(work.clients)
         if closure.exists():
-            wanted = [c for c in wanted if self.names[c] in json.loads(closure.read_text())["participants"]]
+            # a replay of a phase closed at its deadline: the same participants, and the same absentees reported to
+            # the loop (it refuses a phase that lacks a reply the transport did not give up on)
+            got = set(json.loads(closure.read_text())["participants"])
+            self._absent = tuple(c for c in wanted if self.names[c] not in got)
+            wanted = [c for c in wanted if self.names[c] in got]
         spec = spec_of({k: self.template[k] for k in work.upload_keys})
         pending = set(wanted)
         if self.spawn is not None:
@@ -137,6 +142,7 @@ class FileDropTransport(Transport):
                 if reply is not None:
                     pending.discard(c)
                     yield reply
+                    kill_point(f"accepted:{self.names[c]}:r{r:04d}-p{p}")
             self._sweep(r, p)
             if not pending:
                 return
@@ -198,8 +204,11 @@ class FileDropTransport(Transport):
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         assert self._phase is not None
-        r, p, name, wd, _ = self._phase
-        body = {"clients": [self.names[c] for c in clients]}
+        r, p, name, wd, planned = self._phase
+        # every client the work named, not only those who answered: an absent client that catches up later applies the
+        # broadcast and so starts the next phase from the global model, not from its own stale one (the ledger still
+        # counts the bytes of the participants only)
+        body = {"clients": [self.names[c] for c in planned], "participants": [self.names[c] for c in clients]}
         data = pack("broadcast", dict(tensors), self._fields(r, p, name, wd, body), self.st.key)
         self._publish_once(self.layout.broadcast_path(r, p), data)
 

@@ -1,0 +1,420 @@
+"""File-drop federations end to end, with real processes and real files (issue 13, "Must show"; docs/filedrop.md).
+
+Every run here is the toy model, 2 clients, 2 rounds, 24 samples per client, so a client step is a couple of seconds.
+Where a fault must not matter, the final model is compared bitwise with the in-memory run of the same config (and the
+ledger, which shows that nothing was counted twice). Crash points are made deterministic with MODFL_DROP_KILL
+(modfl/transports/filedrop/faults.py) instead of racing a timer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import struct
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load as st_load, load_file
+
+from modfl.core.accumulator import UpdateAccumulator
+from modfl.transports.filedrop import (DropLayout, digest, generate_key, list_quarantine, open_message, pack,
+                                       read_bundle)
+
+from conftest import MODFL
+
+TOY = ["--model", "toy", "--rounds", "2", "--clients", "2", "--samples-per-client", "24", "--eval-every", "0",
+       "--seed", "3"]
+STRATEGIES = {
+    "fedavg": ["--strategy", "fedavg"],
+    "static": ["--strategy", "static", "--modules", "35"],          # toy: fusion and reg_head in phase 2
+    "adaptive": ["--strategy", "adaptive", "--zeta", "2"],
+    "fedlama": ["--strategy", "fedlama", "--warmup-rounds", "0"],
+}
+
+
+def modfl(*args, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    # wide columns: rich wraps tables at 80 in a pipe, which would split the cells the tests read
+    e = {k: v for k, v in os.environ.items() if k != "MODFL_DROP_KILL"}
+    e.update(COLUMNS="250", **(env or {}))
+    return subprocess.run([MODFL, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=e)
+
+
+def ok(res: subprocess.CompletedProcess) -> str:
+    assert res.returncode == 0, f"exit {res.returncode}\n{res.stdout}\n{res.stderr}"
+    return res.stdout
+
+
+def killed(res: subprocess.CompletedProcess) -> None:
+    assert res.returncode == -9, f"expected SIGKILL at the crash point, got exit {res.returncode}\n{res.stderr}"
+
+
+def tensors(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))
+
+
+def assert_same_model(a: Path, b: Path) -> None:
+    ta, tb = tensors(a), tensors(b)
+    assert ta.keys() == tb.keys()
+    diff = [k for k in ta if not torch.equal(ta[k], tb[k])]
+    assert not diff, f"tensors differ bitwise: {diff[:5]}"
+
+
+def assert_same_run(run: Path, ref: Path) -> None:
+    assert_same_model(run / "final.safetensors", ref / "final.safetensors")
+    assert (run / "ledger.csv").read_text() == (ref / "ledger.csv").read_text()
+
+
+_REFS: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="module")
+def memory_run(tmp_path_factory):
+    """The in-memory run of a strategy (same config), run once per module and shared by the tests."""
+    def get(strategy: str) -> Path:
+        if strategy not in _REFS:
+            out = tmp_path_factory.mktemp(f"mem-{strategy}")
+            res = modfl("train", *TOY, *STRATEGIES[strategy], "--transport", "memory", "--out", out, "--json")
+            _REFS[strategy] = Path(json.loads(ok(res))["run_dir"])
+        return _REFS[strategy]
+    return get
+
+
+class DropFed:
+    """A `modfl drop` federation driven step by step through the CLI, as an operator and two robots would."""
+
+    def __init__(self, root: Path, strategy: str = "fedavg", samples: dict[str, int] | None = None):
+        self.home = root / "home"
+        self.drop = self.home / "drop"
+        self.layout = DropLayout(self.drop)
+        self.samples = samples or {"c0": 24, "c1": 24}
+        self.names = sorted(self.samples)
+        ok(modfl("drop", "init", self.home, *TOY, *STRATEGIES[strategy]))
+        for name, n in self.samples.items():
+            ok(modfl("drop", "enroll", self.home, name, "--samples", n))
+
+    def serve(self, *flags, kill: str | None = None) -> subprocess.CompletedProcess:
+        return modfl("drop", "serve", self.home, "--once", *flags,
+                     env={"MODFL_DROP_KILL": kill} if kill else None)
+
+    def client(self, name: str, kill: str | None = None, drop: Path | None = None) -> subprocess.CompletedProcess:
+        return modfl("drop", "client", self.home / "bundles" / name, "--drop", drop or self.drop,
+                     "--shard", f"{self.names.index(name)}/{len(self.names)}",
+                     env={"MODFL_DROP_KILL": kill} if kill else None)
+
+    def status(self) -> str:
+        return ok(modfl("drop", "status", self.home))
+
+    def update(self, name: str, r: int, p: int = 0) -> Path:
+        return self.layout.update_path(name, r, p)
+
+    def quarantined(self) -> dict[str, str]:
+        """found-at path (relative to the drop) -> reason."""
+        return {e.file: e.reason for e in list_quarantine(self.layout)}
+
+    @property
+    def run(self) -> Path:
+        return self.home / "run"
+
+
+def temporaries(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# -- equivalence (issue 13, item 7) ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("strategy", ["fedavg", "static", "adaptive", "fedlama"])
+def test_train_over_filedrop_equals_memory_bitwise(strategy, tmp_path, memory_run):
+    res = modfl("train", *TOY, *STRATEGIES[strategy], "--transport", "filedrop", "--poll-s", "0.05",
+                "--out", tmp_path, "--json")
+    run = Path(json.loads(ok(res))["run_dir"])
+    ref = memory_run(strategy)
+    assert_same_run(run, ref)
+    # the same phases, similarities and bytes in the metrics (wall times differ)
+    strip = lambda d: [{k: v for k, v in json.loads(x).items() if k not in ("wall_s", "compute_s")}
+                       for x in (d / "metrics.jsonl").read_text().splitlines() if json.loads(x)["type"] == "phase"]
+    assert strip(run) == strip(ref)
+    # and it really went through the drop: every phase has its signed work, broadcast and both updates
+    layout = DropLayout(run / "drop")
+    phases = [(ln["round"], ln["phase_index"]) for ln in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())
+              if ln["type"] == "phase"]
+    assert len(phases) >= 2
+    for r, p in phases:
+        assert layout.work_path(r, p).is_file() and layout.broadcast_path(r, p).is_file()
+        for c in ("c000", "c001"):
+            assert layout.update_path(c, r, p).is_file()
+    assert list_quarantine(layout) == []
+
+
+def test_iso_is_refused_in_one_line(tmp_path):
+    res = modfl("train", *TOY, "--strategy", "iso", "--transport", "filedrop", "--out", tmp_path)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "iso" in res.stderr and "memory" in res.stderr
+    assert list(tmp_path.iterdir()) == [], "a refused run leaves no run directory"
+    res = modfl("drop", "init", tmp_path / "home", *TOY, "--strategy", "iso")
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not (tmp_path / "home" / "drop-server.json").exists()
+
+
+# -- modfl drop, step by step ------------------------------------------------------------------------------------------
+
+def test_drop_cli_federation_equals_memory_and_status_shows_it(tmp_path, memory_run):
+    # c1 enrols with a cap above what it holds: its weight is what it claims (24), so the run is still the memory one
+    fed = DropFed(tmp_path, samples={"c0": 24, "c1": 30})
+    assert "no phase published yet" in fed.status()
+    assert "waiting for c0, c1" in ok(fed.serve())
+    assert "trained 1 phase" in ok(fed.client("c0"))
+    status = fed.status()
+    assert "0 of 2 round(s) complete" in status
+    row = next(ln for ln in status.splitlines() if "│ 0 " in ln and "full" in ln)
+    assert "open" in row and "submitted" in row and "waiting" in row
+    ok(fed.client("c1"))
+    assert "waiting for c0, c1" in ok(fed.serve())          # round 0 closed, round 1 published
+    status = fed.status()
+    assert "1 of 2 round(s) complete" in status
+    rows = [ln for ln in status.splitlines() if "full" in ln]
+    assert len(rows) == 2 and "closed" in rows[0] and rows[0].count("accepted") == 2
+    assert "open" in rows[1] and rows[1].count("waiting") == 2
+    assert "quarantine: empty" in status
+    for name in fed.names:
+        out = ok(fed.client(name))
+        assert "trained 1 phase(s), applied 1 broadcast(s)" in out
+    assert "federation finished: 2 rounds" in ok(fed.serve())
+    assert_same_run(fed.run, memory_run("fedavg"))
+    for f in ("config.toml", "metrics.jsonl", "summary.json", "checkpoints/latest.json"):
+        assert (fed.run / f).is_file(), f
+    status = fed.status()
+    assert "2 of 2 round(s) complete, finished" in status
+    assert sum(ln.count("accepted") for ln in status.splitlines()) == 4
+    # a finished federation is finished: another server step changes nothing, a client step has nothing to do
+    before = (fed.run / "final.safetensors").read_bytes()
+    assert "federation finished" in ok(fed.serve())
+    assert (fed.run / "final.safetensors").read_bytes() == before
+    out = ok(fed.client("c0"))
+    assert "trained 0 phase(s), applied 1 broadcast(s)" in out
+
+
+# -- crashes -------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_server_and_clients_killed_at_every_step_lose_nothing(tmp_path, memory_run):
+    fed = DropFed(tmp_path)
+    work0 = fed.layout.work_path(0, 0)
+    bc0 = fed.layout.broadcast_path(0, 0)
+    # the server dies mid-publish of the first work file: only its temporary exists, which every reader skips
+    killed(fed.serve(kill=f"write:*/{work0.relative_to(fed.home)}"))
+    assert not work0.exists() and temporaries(work0.parent)
+    assert "waiting for c0, c1" in ok(fed.serve())
+    # c0 dies mid-upload: no update under the final name, and the next step publishes the same (deterministic) update
+    up0 = fed.update("c0", 0)
+    killed(fed.client("c0", kill=f"write:*/{up0.relative_to(fed.home)}"))
+    assert not up0.exists() and temporaries(up0.parent)
+    ok(fed.client("c0"))
+    kept = (fed.home / "bundles" / "c0" / "state" / "sent" / "r0000-p0.update.safetensors").read_bytes()
+    assert up0.read_bytes() == kept
+    ok(fed.client("c1"))
+    # mid-aggregation: c0's update is in the accumulator, c1's not yet read
+    killed(fed.serve(kill="accepted:c0:r0000-p0"))
+    assert not bc0.exists()
+    # mid-publish of the broadcast, then just after it (published, round not yet checkpointed)
+    killed(fed.serve(kill=f"write:*/{bc0.relative_to(fed.home)}"))
+    assert not bc0.exists()
+    killed(fed.serve(kill=f"wrote:*/{bc0.relative_to(fed.home)}"))
+    published = bc0.read_bytes()
+    assert not (fed.run / "checkpoints" / "latest.json").exists()
+    # a robot applies that broadcast before the server comes back; the replay must publish exactly the same one
+    assert "applied 1 broadcast" in ok(fed.client("c0"))
+    killed(fed.serve(kill=f"write:*/{fed.layout.work_path(1, 0).relative_to(fed.home)}"))
+    assert json.loads((fed.run / "checkpoints" / "latest.json").read_text())["next_round"] == 1
+    assert "waiting for c0, c1" in ok(fed.serve())
+    assert bc0.read_bytes() == published
+    ok(fed.client("c0"))
+    # c1 dies right after its upload, before recording it: the rerun trains again and finds the same bytes there
+    up1 = fed.update("c1", 1)
+    killed(fed.client("c1", kill=f"wrote:*/{up1.relative_to(fed.home)}"))
+    first, mtime = up1.read_bytes(), up1.stat().st_mtime_ns
+    assert "trained 1 phase" in ok(fed.client("c1"))
+    assert up1.read_bytes() == first and up1.stat().st_mtime_ns == mtime, "same update, not written again"
+    killed(fed.serve(kill="accepted:c1:r0001-p0"))
+    assert "federation finished" in ok(fed.serve())
+    assert_same_run(fed.run, memory_run("fedavg"))
+    assert list_quarantine(fed.layout) == [], "crashes leave only temporaries, never a file to quarantine"
+
+
+# -- a hostile drop ------------------------------------------------------------------------------------------------------
+
+class _Bomb:
+    """Unpickling this creates the file named: proof that something was unpickled."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def _new_entries(fed: DropFed, before: list) -> list[tuple[str, str]]:
+    now = [(e.name, e.file, e.reason) for e in list_quarantine(fed.layout)]
+    return sorted((f, reason) for name, f, reason in now if name not in {b[0] for b in before})
+
+
+def _snapshot(fed: DropFed) -> list:
+    return [(e.name, e.file, e.reason) for e in list_quarantine(fed.layout)]
+
+
+@pytest.mark.slow
+def test_hostile_files_are_quarantined_with_reasons_and_change_nothing(tmp_path, memory_run):
+    fed = DropFed(tmp_path)
+    marker = tmp_path / "unpickled"
+    bundle = {n: read_bundle(fed.home / "bundles" / n) for n in fed.names}
+    ok(fed.serve())
+    work0 = fed.layout.work_path(0, 0).read_bytes()
+    ok(fed.client("c0"))
+    up0, up1 = fed.update("c0", 0), fed.update("c1", 0)
+    u0 = up0.read_bytes()
+    outbox0 = up0.parent
+
+    # 1. a bit flip in c0's data, c0's update in c1's outbox (impersonation), a copy under another name, an unenrolled
+    #    client's signed update, a pickle .pt file
+    flipped = bytearray(u0)
+    flipped[-5] ^= 0x10
+    up0.write_bytes(bytes(flipped))
+    up1.write_bytes(u0)
+    (outbox0 / "r0000-p0.update.copy.safetensors").write_bytes(u0)
+    mallory = fed.layout.update_path("mallory", 0, 0)
+    mallory.parent.mkdir(parents=True)
+    mallory.write_bytes(pack("update", st_load(u0), {"federation": bundle["c0"].federation, "round": 0, "phase": 0,
+                                                      "phase_name": "full", "sender": "mallory",
+                                                      "base": digest(work0), "body": {"samples": 1}},
+                             generate_key()))
+    torch.save({"w": _Bomb(marker)}, outbox0 / "model.pt")
+    before = _snapshot(fed)
+    assert "waiting for c0, c1" in ok(fed.serve())
+    got = dict(_new_entries(fed, before))
+    assert len(_new_entries(fed, before)) == 5, _new_entries(fed, before)
+    assert "payload digest mismatch" in got["clients/c0/outbox/r0000-p0.update.safetensors"]
+    assert "signature does not verify with the key of 'c1'" in got["clients/c1/outbox/r0000-p0.update.safetensors"]
+    assert "not an update file" in got["clients/c0/outbox/r0000-p0.update.copy.safetensors"]
+    assert "not an update file" in got["clients/c0/outbox/model.pt"]
+    assert "'mallory' is not enrolled" in got["clients/mallory/outbox/r0000-p0.update.safetensors"]
+
+    # 2. c0 publishes its kept copy again; c1's name now holds a raw pickle, c0's next-round name a header bomb
+    assert "published round 0 phase 0's update again" in ok(fed.client("c0"))
+    assert up0.read_bytes() == u0
+    up1.write_bytes(pickle.dumps({"w": _Bomb(marker)}, protocol=2))
+    fed.update("c0", 1).write_bytes(struct.pack("<Q", 1 << 40) + b'{"__metadata__":{}}')
+    before = _snapshot(fed)
+    assert "waiting for c1" in ok(fed.serve())
+    got = _new_entries(fed, before)
+    assert len(got) == 1 and got[0][0] == "clients/c1/outbox/r0000-p0.update.safetensors" and "pickle" in got[0][1]
+    assert fed.update("c0", 1).exists(), "a next-round name is not read before that round"
+
+    # 3. c1 signs an honest-looking update that claims more samples than it enrolled with
+    over = pack("update", st_load(u0), {"federation": bundle["c1"].federation, "round": 0, "phase": 0,
+                                         "phase_name": "full", "sender": "c1", "base": digest(work0),
+                                         "body": {"samples": 25, "seconds": 0.0, "metrics": {}}}, bundle["c1"].key)
+    up1.write_bytes(over)
+    before = _snapshot(fed)
+    assert "waiting for c1" in ok(fed.serve())
+    got = _new_entries(fed, before)
+    assert len(got) == 1 and "claims 25 samples, more than the 24" in got[0][1]
+
+    # 4. c1's real update arrives truncated (still syncing): the server waits, quarantines nothing
+    ok(fed.client("c1"))
+    u1 = up1.read_bytes()
+    os.truncate(up1, len(u1) // 2)
+    before = _snapshot(fed)
+    assert "waiting for c1" in ok(fed.serve())
+    assert _new_entries(fed, before) == [] and up1.stat().st_size == len(u1) // 2
+    # 5. the sync completes; meanwhile c1's round-0 update was copied under its round-1 name (a replay)
+    with open(up1, "ab") as f:
+        f.write(u1[len(u1) // 2:])
+    shutil.copyfile(up1, fed.update("c1", 1))
+    before = _snapshot(fed)
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())
+    got = dict(_new_entries(fed, before))
+    assert len(got) == 2, got
+    assert "header claims 1099511627776 bytes" in got["clients/c0/outbox/r0001-p0.update.safetensors"]
+    assert "round is '0', expected '1' (stale or replayed)" in got["clients/c1/outbox/r0001-p0.update.safetensors"]
+
+    # 6. round 1: c0's update is read by one server step, then published again with the same bytes: counted once
+    ok(fed.client("c0"))
+    assert "waiting for c1" in ok(fed.serve())
+    v0 = fed.update("c0", 1).read_bytes()
+    fed.update("c0", 1).unlink()
+    fed.update("c0", 1).write_bytes(v0)
+    ok(fed.client("c1"))
+    assert "federation finished" in ok(fed.serve())
+
+    assert not marker.exists(), "something was unpickled"
+    assert_same_run(fed.run, memory_run("fedavg"))        # the ledger too: nothing counted twice
+    status = fed.status()
+    for reason in ("payload digest mismatch", "is not enrolled", "pickle", "claims 25 samples", "stale or replayed",
+                   "header claims"):
+        assert reason in status, reason
+    assert len(list_quarantine(fed.layout)) == 9
+
+
+# -- deadline and quorum -------------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_deadline_closes_with_the_quorum_replays_the_same_and_ignores_late_updates(tmp_path):
+    fed = DropFed(tmp_path)
+    ok(fed.serve())
+    work0 = fed.layout.work_path(0, 0)
+    ok(fed.client("c0"))
+    # c1 works from an old copy of the drop (its sync is behind): its update reaches the real drop only later
+    lagging = tmp_path / "lagging-drop"
+    shutil.copytree(fed.drop, lagging)
+    ok(fed.client("c1", drop=lagging))
+    # an hour "passes" (the work file's age is what the deadline measures); the server closes with c0 alone, and is
+    # killed before publishing the broadcast
+    old = work0.stat().st_mtime - 3600
+    os.utime(work0, (old, old))
+    killed(fed.serve("--deadline", "600", "--quorum", "1",
+                     kill=f"write:*/{fed.layout.broadcast_path(0, 0).relative_to(fed.home)}"))
+    closure = json.loads((fed.home / "state" / "closures" / "r0000-p0.json").read_text())
+    assert closure["participants"] == ["c0"] and closure["absent"] == ["c1"]
+    # c1's update arrives late; a restarted server without any deadline closes the phase exactly as recorded
+    late = fed.update("c1", 0)
+    shutil.copyfile(DropLayout(lagging).update_path("c1", 0, 0), late)
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())
+    assert late.exists() and list_quarantine(fed.layout) == [], "a late update is ignored, not quarantined"
+    # weights renormalised over the participants: the new model is w0 + the mean of c0's update alone
+    w0 = st_load(work0.read_bytes())
+    u0 = st_load(fed.update("c0", 0).read_bytes())
+    acc = UpdateAccumulator({"all": sorted(u0)}, w0)
+    acc.add(0, 24, u0)
+    mean = acc.finalize().update
+    bc = st_load(fed.layout.broadcast_path(0, 0).read_bytes())
+    assert sorted(bc) == sorted(u0)
+    for k in bc:
+        assert torch.equal(bc[k], w0[k] + mean[k]), k
+    status = fed.status()
+    row0 = next(ln for ln in status.splitlines() if "closed at deadline" in ln)
+    assert "accepted" in row0 and "late, ignored" in row0
+    # round 1: c0 answers, c1 stays away; the phase closes at its deadline again and the federation finishes
+    ok(fed.client("c0"))
+    work1 = fed.layout.work_path(1, 0)
+    os.utime(work1, (old, old))
+    assert "federation finished" in ok(fed.serve("--deadline", "600", "--quorum", "1"))
+    ledger = (fed.run / "ledger.csv").read_text().splitlines()
+    head = ledger[0].split(",")
+    ups = {(row[head.index("round")], row[head.index("client")]) for row in map(lambda x: x.split(","), ledger[1:])
+           if row[head.index("direction")] == "up"}
+    assert ups == {("0", "0"), ("1", "0")}, "only the participant's bytes are counted"
+    # c1 comes back: it applies round 0's broadcast, skips round 1 (closed without it: no training, no late file) and
+    # ends holding the federation's final model
+    out = ok(fed.client("c1"))
+    assert "caught up on 1 phase(s) closed without it" in out and "applied 2 broadcast(s)" in out
+    assert not fed.update("c1", 1).exists()
+    from modfl.core.rundir import load_tensors
+    state, _ = load_tensors(fed.home / "bundles" / "c1" / "state" / "client_state.safetensors")
+    final = tensors(fed.run / "final.safetensors")
+    floats = [k for k, v in final.items() if v.is_floating_point()]
+    assert floats and all(torch.equal(state[k], final[k]) for k in floats)
+    status = fed.status()
+    assert status.count("closed at deadline") == 2 and "absent" in status
