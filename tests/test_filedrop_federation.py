@@ -190,9 +190,9 @@ def test_drop_cli_federation_equals_memory_and_status_shows_it(tmp_path, memory_
     assert "2 of 2 round(s) complete, finished" in status
     assert sum(ln.count("accepted") for ln in status.splitlines()) == 4
     # a finished federation is finished: another server step changes nothing, a client step has nothing to do
-    before = (fed.run / "final.safetensors").read_bytes()
+    shutil.copyfile(fed.run / "final.safetensors", tmp_path / "before.safetensors")
     assert "federation finished" in ok(fed.serve())
-    assert (fed.run / "final.safetensors").read_bytes() == before
+    assert_same_model(fed.run / "final.safetensors", tmp_path / "before.safetensors")
     out = ok(fed.client("c0"))
     assert "trained 0 phase(s), applied 1 broadcast(s)" in out
 

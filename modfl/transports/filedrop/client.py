@@ -25,7 +25,7 @@ from modfl.core.transport import ClientNode, PhaseWork
 from modfl.errors import UserError
 from modfl.transports.filedrop.enrolment import Bundle, read_bundle
 from modfl.transports.filedrop.layout import DropLayout
-from modfl.transports.filedrop.message import Incomplete, Rejected, digest, open_message, pack, publish
+from modfl.transports.filedrop.message import Incomplete, Rejected, digest, open_message, pack, peek, publish
 from modfl.transports.filedrop.names import SERVER
 from modfl.transports.filedrop.server import read_config
 
@@ -153,17 +153,22 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
                               tuple(body["train_modules"]),
                               None if body["train_keys"] is None else tuple(body["train_keys"]),
                               tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
+                # always train: the client's own state must advance as training leaves it (what the broadcast does
+                # not overwrite stays local), also when this is a redo after a kill
                 reply = node.work(w)
-                metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
-                upd = pack("update", reply.update, {"federation": fed, "round": r, "phase": p,
-                                                    "phase_name": work.phase_name, "sender": me,
-                                                    "base": work.digest,
-                                                    "body": {"samples": reply.num_samples, "seconds": reply.seconds,
-                                                             "metrics": metrics}}, bundle.key)
-                # keep a copy: until the phase closes, a lost or quarantined upload is published again
                 sent = state_dir / "sent" / f"{tag}.update.safetensors"
-                sent.parent.mkdir(parents=True, exist_ok=True)
-                publish(sent, upd)
+                upd = _kept_update(sent, work.digest)
+                if upd is None:
+                    metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
+                    upd = pack("update", reply.update, {"federation": fed, "round": r, "phase": p,
+                                                        "phase_name": work.phase_name, "sender": me,
+                                                        "base": work.digest,
+                                                        "body": {"samples": reply.num_samples,
+                                                                 "seconds": reply.seconds, "metrics": metrics}},
+                               bundle.key)
+                    # keep a copy: until the phase closes, a lost or quarantined upload is published again
+                    sent.parent.mkdir(parents=True, exist_ok=True)
+                    publish(sent, upd)
                 _publish_update(layout, me, r, p, upd)
                 report["trained"].append(tag)
                 log(f"{me}: trained round {r} phase {p} ({work.phase_name}), update published")
@@ -191,6 +196,22 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
             save()
             (state_dir / "sent" / f"{tag}.update.safetensors").unlink(missing_ok=True)
     return report
+
+
+def _kept_update(sent: Path, work_digest: str) -> bytes | None:
+    """The update this client already signed for this work, if a kill interrupted the step after it was kept.
+
+    A redo trains to the same tensors, but its body records other timings, so packing again would give a second,
+    different signed update for the same phase; the server may already have read the first. Sending the kept bytes
+    makes a redo byte-identical. A kept file bound to other work (a reused state directory) is ignored."""
+    try:
+        data = sent.read_bytes()
+    except FileNotFoundError:
+        return None
+    try:
+        return data if peek(sent).get("base") == work_digest else None
+    except (Incomplete, Rejected):
+        return None
 
 
 def _closed(layout: DropLayout, bundle: Bundle, r: int, p: int) -> bool:

@@ -185,8 +185,9 @@ class FileDropTransport(Transport):
         metrics = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         seconds = msg.body.get("seconds")
         seconds = float(seconds) if isinstance(seconds, (int, float)) and not isinstance(seconds, bool) else 0.0
-        # the tensors view the file's bytes; copy so the file may be moved or synced away later
-        return Reply(c, samples, {k: v.clone() for k, v in msg.tensors.items()}, seconds, metrics)
+        # the tensors view the buffer the file was read into (memory of this process, not a mapping of the file), so
+        # they stay valid whatever happens to the file later; no copy needed (12.8 MB per paper-size update)
+        return Reply(c, samples, dict(msg.tensors), seconds, metrics)
 
     def _sweep(self, r: int, p: int) -> None:
         """Quarantine what has no business in the drop: files in unenrolled clients' folders, and files in enrolled
