@@ -106,24 +106,34 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
     state_dir = Path(state_dir)
     state_dir.mkdir(parents=True, exist_ok=True)
     spath = state_dir / STATE_FILE
-    node = build_node(config, data, device)
     done: list[str] = []
+    saved: dict | None = None
     if spath.exists():
         saved, meta = load_tensors(spath)
         if meta.get("federation") != bundle.federation or meta.get("client") != bundle.client:
             raise UserError(f"{spath}: the state of another federation or client; use a state directory per client "
                             "and federation")
-        node.receive(saved)
         done = json.loads(meta.get("done", "[]"))
-    if node.num_samples > bundle.samples:
-        raise UserError(f"this client holds {node.num_samples} samples but enrolled with {bundle.samples}; the server "
-                        "would refuse its updates (re-enrol with the right --samples)")
     handled = set(done)
+    built: list[ClientNode] = []
+
+    def get_node() -> ClientNode:
+        # built only when an event needs it: a step with nothing new (the usual --watch poll) reads no data and
+        # builds no model
+        if not built:
+            node = build_node(config, data, device)
+            if saved is not None:
+                node.receive(saved)
+            if node.num_samples > bundle.samples:
+                raise UserError(f"this client holds {node.num_samples} samples but enrolled with {bundle.samples}; "
+                                "the server would refuse its updates (re-enrol with the right --samples)")
+            built.append(node)
+        return built[0]
     report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [], "waiting": None}
     me, fed = bundle.client, bundle.federation
 
     def save() -> None:
-        save_tensors(spath, node.state, {"federation": fed, "client": me, "done": json.dumps(done),
+        save_tensors(spath, get_node().state, {"federation": fed, "client": me, "done": json.dumps(done),
                                          "format": "modfl-drop-client-state-1"})
 
     for r, p in _events(layout):
@@ -145,17 +155,17 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
                 # the phase closed without this client (it was offline past the deadline): an update now would be
                 # ignored, so do not spend the robot's time on it; the download still matters (later phases build on
                 # it, e.g. the partial phase's w^(r+1/2)), and the broadcast applied next brings the client back in step
-                node.receive({k: v.clone() for k, v in work.tensors.items()})
+                get_node().receive({k: v.clone() for k, v in work.tensors.items()})
                 report["skipped"].append(tag)
                 log(f"{me}: round {r} phase {p} closed without this client; caught up without training")
             elif me in body["clients"]:
-                w = PhaseWork(r, p, work.phase_name, (node.client_id,), {k: v.clone() for k, v in work.tensors.items()},
+                w = PhaseWork(r, p, work.phase_name, (get_node().client_id,), {k: v.clone() for k, v in work.tensors.items()},
                               tuple(body["train_modules"]),
                               None if body["train_keys"] is None else tuple(body["train_keys"]),
                               tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
                 # always train: the client's own state must advance as training leaves it (what the broadcast does
                 # not overwrite stays local), also when this is a redo after a kill
-                reply = node.work(w)
+                reply = get_node().work(w)
                 sent = state_dir / "sent" / f"{tag}.update.safetensors"
                 upd = _kept_update(sent, work.digest)
                 if upd is None:
@@ -189,7 +199,7 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
             except Rejected as e:
                 raise UserError(f"{bpath}: refused ({e.reason}); not applying it") from None
             if me in bc.body["clients"]:
-                node.receive({k: v.clone() for k, v in bc.tensors.items()})
+                get_node().receive({k: v.clone() for k, v in bc.tensors.items()})
                 report["applied"].append(tag)
             done.append(f"{tag}:broadcast")
             handled.add(f"{tag}:broadcast")
@@ -238,6 +248,12 @@ def _publish_update(layout: DropLayout, me: str, r: int, p: int, data: bytes) ->
 def watch(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData, device: str = "cpu",
           poll_s: float = 10.0, log=print) -> None:
     while True:
-        report = client_step(bundle_dir, drop, state_dir, data, device, log)
-        if not report["trained"] and not report["applied"]:
+        try:
+            report = client_step(bundle_dir, drop, state_dir, data, device, log)
+        except Incomplete as e:
+            # the federation's configuration has not reached this robot yet: normal for a robot started first
+            log(f"waiting: {e}")
+            time.sleep(poll_s)
+            continue
+        if not report["trained"] and not report["applied"] and not report["skipped"]:
             time.sleep(poll_s)

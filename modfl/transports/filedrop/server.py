@@ -66,7 +66,8 @@ def read_config(layout: DropLayout, federation: str, server_key) -> tuple[dict, 
         msg = open_message(path, server_key, {"federation": federation, "kind": "config", "sender": SERVER,
                                               "round": 0, "phase": 0, "base": None})
     except Incomplete:
-        raise UserError(f"{path}: not there yet (the server has not published the federation, or the drop is still "
+        # Incomplete (a UserError: one line for a single step) so that a watching client waits for it instead
+        raise Incomplete(f"{path}: not there yet (the server has not published the federation, or the drop is still "
                         "syncing); try again later") from None
     return dict(msg.body["config"]), list(msg.body["clients"])
 
@@ -136,6 +137,7 @@ class FileDropTransport(Transport):
         if self.spawn is not None:
             self.spawn([self.names[c] for c in sorted(pending)], r, p)
         published = os.stat(wpath).st_mtime
+        announced: set[int] = set()
         while True:
             for c in sorted(pending):
                 reply = self._read_update(c, r, p, wd, spec)
@@ -163,6 +165,10 @@ class FileDropTransport(Transport):
                 return
             if self.once:
                 raise DropPending(r, p, [self.names[c] for c in sorted(pending)])
+            if announced != pending:
+                # once per change, not per poll: the operator sees who holds the phase up
+                self.log(f"round {r} phase {p}: waiting for {', '.join(self.names[c] for c in sorted(pending))}")
+                announced = set(pending)
             time.sleep(self.poll_s)
 
     def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
