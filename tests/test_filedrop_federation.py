@@ -21,7 +21,7 @@ import torch
 from safetensors.torch import load as st_load, load_file
 
 from modfl.core.accumulator import UpdateAccumulator
-from modfl.transports.filedrop import (DropLayout, digest, generate_key, list_quarantine, open_message, pack,
+from modfl.transports.filedrop import (DropLayout, digest, generate_key, list_quarantine, pack,
                                        read_bundle)
 
 from conftest import MODFL
