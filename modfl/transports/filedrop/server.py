@@ -25,6 +25,7 @@ from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
 from modfl.transports.filedrop.atomic import atomic_write
 from modfl.transports.filedrop.enrolment import ServerState
+from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
 from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, publish,
                                                spec_of, tensors_digest)
@@ -65,7 +66,8 @@ def read_config(layout: DropLayout, federation: str, server_key) -> tuple[dict, 
         msg = open_message(path, server_key, {"federation": federation, "kind": "config", "sender": SERVER,
                                               "round": 0, "phase": 0, "base": None})
     except Incomplete:
-        raise UserError(f"{path}: not there yet (the server has not published the federation, or the drop is still "
+        # Incomplete (a UserError: one line for a single step) so that a watching client waits for it instead
+        raise Incomplete(f"{path}: not there yet (the server has not published the federation, or the drop is still "
                         "syncing); try again later") from None
     return dict(msg.body["config"]), list(msg.body["clients"])
 
@@ -125,18 +127,24 @@ class FileDropTransport(Transport):
         closure = self._closure_path(r, p)
         wanted = list(work.clients)
         if closure.exists():
-            wanted = [c for c in wanted if self.names[c] in json.loads(closure.read_text())["participants"]]
+            # a replay of a phase closed at its deadline: the same participants, and the same absentees reported to
+            # the loop (it refuses a phase that lacks a reply the transport did not give up on)
+            got = set(json.loads(closure.read_text())["participants"])
+            self._absent = tuple(c for c in wanted if self.names[c] not in got)
+            wanted = [c for c in wanted if self.names[c] in got]
         spec = spec_of({k: self.template[k] for k in work.upload_keys})
         pending = set(wanted)
         if self.spawn is not None:
             self.spawn([self.names[c] for c in sorted(pending)], r, p)
         published = os.stat(wpath).st_mtime
+        announced: set[int] = set()
         while True:
             for c in sorted(pending):
                 reply = self._read_update(c, r, p, wd, spec)
                 if reply is not None:
                     pending.discard(c)
                     yield reply
+                    kill_point(f"accepted:{self.names[c]}:r{r:04d}-p{p}")
             self._sweep(r, p)
             if not pending:
                 return
@@ -157,6 +165,10 @@ class FileDropTransport(Transport):
                 return
             if self.once:
                 raise DropPending(r, p, [self.names[c] for c in sorted(pending)])
+            if announced != pending:
+                # once per change, not per poll: the operator sees who holds the phase up
+                self.log(f"round {r} phase {p}: waiting for {', '.join(self.names[c] for c in sorted(pending))}")
+                announced = set(pending)
             time.sleep(self.poll_s)
 
     def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
@@ -179,8 +191,9 @@ class FileDropTransport(Transport):
         metrics = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         seconds = msg.body.get("seconds")
         seconds = float(seconds) if isinstance(seconds, (int, float)) and not isinstance(seconds, bool) else 0.0
-        # the tensors view the file's bytes; copy so the file may be moved or synced away later
-        return Reply(c, samples, {k: v.clone() for k, v in msg.tensors.items()}, seconds, metrics)
+        # the tensors view the buffer the file was read into (memory of this process, not a mapping of the file), so
+        # they stay valid whatever happens to the file later; no copy needed (12.8 MB per paper-size update)
+        return Reply(c, samples, dict(msg.tensors), seconds, metrics)
 
     def _sweep(self, r: int, p: int) -> None:
         """Quarantine what has no business in the drop: files in unenrolled clients' folders, and files in enrolled
@@ -198,8 +211,11 @@ class FileDropTransport(Transport):
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         assert self._phase is not None
-        r, p, name, wd, _ = self._phase
-        body = {"clients": [self.names[c] for c in clients]}
+        r, p, name, wd, planned = self._phase
+        # every client the work named, not only those who answered: an absent client that catches up later applies the
+        # broadcast and so starts the next phase from the global model, not from its own stale one (the ledger still
+        # counts the bytes of the participants only)
+        body = {"clients": [self.names[c] for c in planned], "participants": [self.names[c] for c in clients]}
         data = pack("broadcast", dict(tensors), self._fields(r, p, name, wd, body), self.st.key)
         self._publish_once(self.layout.broadcast_path(r, p), data)
 
