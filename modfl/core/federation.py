@@ -7,7 +7,6 @@ broadcast, and checkpoints after every round so a killed run resumes to a bitwis
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ from modfl.core.accumulator import UpdateAccumulator
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition
 from modfl.core.plan import PhasePlan, build_context, plan_phase
-from modfl.core.rundir import RunDir, atomic_write_text, load_tensors, save_tensors
+from modfl.core.rundir import RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
 from modfl.core.statedict import apply_delta
 from modfl.core.strategy import Phase, PhaseResult, Strategy
@@ -288,7 +287,8 @@ class Federation:
             "clients": cpath.name if states is not None else None,
             "strategy": self.strategy.state_dict(), "compute_s": {str(k): v for k, v in self.state.compute_s.items()},
             "wall_s": self.state.wall_s, "last_eval": self.state.last_eval, "config_hash": self.config_hash,
-            "ledger_rows": len(self.ledger.rows),
+            "ledger_rows": len(self.ledger.rows), "metrics_lines": len(self.metrics_lines),
+            "threads": torch.get_num_threads(),
         }
         rd.write_json(rd.latest, info)
         for old in rd.checkpoints.glob("round_*.safetensors"):
@@ -305,11 +305,19 @@ class Federation:
             self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] < 0]
             rd.rewrite_metrics(self.metrics_lines)
             return 0
-        info = json.loads(ck.read_text())
+        info = read_json(ck, "; the run cannot be resumed from it")
+        if not isinstance(info, dict) or not {"round", "next_round", "global", "strategy", "compute_s",
+                                               "wall_s", "ledger_rows"} <= set(info):
+            raise UserError(f"{ck} is damaged (fields missing); the run cannot be resumed from it")
         if info.get("config_hash") != self.config_hash:
-            raise UserError(f"{self.run_dir}: config.toml no longer matches the run's checkpoints (it was edited); "
+            raise UserError(f"{rd.config} no longer matches the run's checkpoints (it was edited); "
                             "restore it or start a new run")
-        gstate, meta = load_tensors(rd.checkpoints / info["global"])
+        gpath = rd.checkpoints / info["global"]
+        gstate, meta = load_tensors(gpath)   # verifies the tensors' digest
+        # a checkpoint copied in from another run, or from another round, carries its own hash and round
+        if meta.get("config_hash", self.config_hash) != self.config_hash or meta.get("round") != str(info["round"]):
+            raise UserError(f"{gpath} belongs to another run or round (config hash {meta.get('config_hash')}, round "
+                            f"{meta.get('round')}; latest.json expects {self.config_hash}, round {info['round']})")
         if ModulePartition.from_json(meta.get("partition", "[]")) != self.partition:
             raise UserError(f"{self.run_dir}: the checkpoint's module partition differs from this model's; "
                             "resume with the same model and preset")
@@ -319,7 +327,12 @@ class Federation:
                                 "resume with the same model and preset")
             v.copy_(gstate[k])
         if info.get("clients"):
-            flat, _ = load_tensors(rd.checkpoints / info["clients"])
+            cpath = rd.checkpoints / info["clients"]
+            flat, cmeta = load_tensors(cpath)
+            if cmeta.get("config_hash", self.config_hash) != self.config_hash or cmeta.get("round") != str(info["round"]):
+                raise UserError(f"{cpath} belongs to another run or round (config hash {cmeta.get('config_hash')}, "
+                                f"round {cmeta.get('round')}; latest.json expects {self.config_hash}, round "
+                                f"{info['round']})")
             states: dict[int, dict[str, torch.Tensor]] = {}
             for fk, v in flat.items():
                 cid, k = fk.split("/", 1)
@@ -329,12 +342,37 @@ class Federation:
         self.state = RunState(next_round=info["next_round"],
                               compute_s={int(k): v for k, v in info["compute_s"].items()},
                               wall_s=info["wall_s"], last_eval=info.get("last_eval"))
-        self.ledger = CommLedger.from_csv(rd.ledger.read_text(), self.key_module)
-        self.ledger.rows = self.ledger.rows[:info["ledger_rows"]]
+        self.ledger = self._read_ledger(info)
         # keep only metrics of completed rounds (a killed run may have logged part of the next one)
-        self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] <= info["round"]]
+        lines = [ln for ln in rd.read_metrics() if ln.get("round", 0) <= info["round"]]
+        want = info.get("metrics_lines")     # absent in checkpoints written before the count was stored
+        if want is not None and len(lines) != want:
+            raise UserError(f"{rd.metrics} has {len(lines)} lines up to round {info['round']}, the checkpoint "
+                            f"recorded {want}; the file is damaged (restore it or start a new run)")
+        self.metrics_lines = lines
         rd.rewrite_metrics(self.metrics_lines)
         return self.state.next_round
+
+    def _read_ledger(self, info: dict) -> CommLedger:
+        """The ledger as of the checkpoint: a missing, unparsable or truncated ledger.csv is refused, since resuming
+        from it would under-count the bytes moved (and a --budget-gb check would then be wrong)."""
+        path = self.rundir.ledger
+        try:
+            ledger = CommLedger.from_csv(path.read_text(encoding="utf-8"), self.key_module)
+        except FileNotFoundError:
+            raise UserError(f"{path} is missing; the run's byte counts cannot be restored (restore it or start a "
+                            "new run)") from None
+        except (ValueError, IndexError, KeyError, UnicodeDecodeError) as e:
+            raise UserError(f"{path} is damaged ({e}); restore it or start a new run") from None
+        want = int(info["ledger_rows"])
+        if len(ledger.rows) < want:
+            raise UserError(f"{path} has {len(ledger.rows)} rows, the checkpoint of round {info['round']} recorded "
+                            f"{want}; the file is truncated (restore it or start a new run)")
+        # rows beyond the checkpoint come from a phase after it (a budget stop writes the ledger at the end)
+        ledger.rows = ledger.rows[:want]
+        if any(r.round > info["round"] for r in ledger.rows):
+            raise UserError(f"{path} does not match the checkpoint of round {info['round']}; the file is damaged")
+        return ledger
 
     # -- reporting -------------------------------------------------------------------------------------------------------------
     def summary(self) -> dict:

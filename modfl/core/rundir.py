@@ -37,6 +37,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp creates 0600; a run's files get the mode an ordinary open() would give (0666 less the umask), so
+        # a group that shares a run directory can read it
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -54,6 +57,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             os.close(dfd)
     except OSError:
         pass
+
+
+def _umask() -> int:
+    # os.umask can only be read by setting it; set it straight back (no thread of ours creates files meanwhile)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -103,12 +113,31 @@ def load_toml(path: Path) -> dict:
             return tomllib.load(f)
     except FileNotFoundError:
         raise UserError(f"config file {path} does not exist") from None
+    except IsADirectoryError:
+        raise UserError(f"config file {path} is a directory; pass a .toml file (e.g. a run's config.toml)") from None
+    except PermissionError:
+        raise UserError(f"config file {path} cannot be read (permission denied)") from None
+    except UnicodeDecodeError:
+        raise UserError(f"config file {path} is not text (not UTF-8); pass a TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise UserError(f"config file {path} is not valid TOML: {e}") from None
 
 
+def read_json(path: Path, what: str = "") -> Any:
+    """A JSON file the run wrote; missing, truncated or damaged is one line naming the file."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"{path} is missing{what}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path} is damaged (not valid JSON: {e}){what}") from None
+
+
 def config_hash(config: Mapping[str, Any]) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+MAX_NAME = 100     # a run directory is <date>-<name>[-k]; file systems refuse names over 255 bytes
 
 
 # -- run directory ---------------------------------------------------------------------------------------------------------
@@ -133,6 +162,8 @@ class RunDir:
     def create(cls, base: Path, name: str, date: str) -> "RunDir":
         """A new, empty run directory `<base>/<date>-<name>` (a numbered suffix if it exists)."""
         safe = re.sub(r"[^A-Za-z0-9_.-]+", "-", name).strip("-") or "run"
+        if len(safe) > MAX_NAME:
+            raise UserError(f"run name is {len(safe)} characters; at most {MAX_NAME} (it becomes a directory name)")
         d = Path(base) / f"{date}-{safe}"
         if d.exists():
             i = 2
@@ -241,9 +272,44 @@ def new_run_dir(base: Path, name: str, date: str) -> Path:
 
 
 # -- safetensors -----------------------------------------------------------------------------------------------------------
+DIGEST_KEY = "tensors_sha256"
+
+
+def tensors_digest(tensors: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order (what a checkpoint's metadata holds,
+    so a bit flip or a tensor copied in from elsewhere is caught on load)."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().to("cpu").contiguous()
+        h.update(f"{k}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.view(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _canonical(blob: bytes) -> bytes:
+    """safetensors bytes with the JSON header written in sorted key order: the library keeps its metadata in a hash
+    map, so two saves of the same tensors and metadata can order the header differently (non-identical files)."""
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-(8 + len(text)) % 8)    # the data starts 8-byte aligned, as the library writes it
+    return len(text).to_bytes(8, "little") + text + blob[8 + n:]
+
+
 def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> None:
     contiguous = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    atomic_write_bytes(path, save(contiguous, metadata={k: str(v) for k, v in metadata.items()}))
+    meta = {k: str(v) for k, v in metadata.items()}
+    meta[DIGEST_KEY] = tensors_digest(contiguous)
+    atomic_write_bytes(path, _canonical(save(contiguous, metadata=meta)))
+
+
+def verify_tensors(path: Path, tensors: Mapping[str, torch.Tensor], meta: Mapping[str, str]) -> None:
+    """Refuse tensors whose digest differs from the one stored when they were written (files written before digests
+    existed have none and are accepted)."""
+    want = meta.get(DIGEST_KEY)
+    if want is not None and tensors_digest(tensors) != want:
+        raise UserError(f"{path}: the tensors do not match the digest stored in the file; the file is damaged "
+                        "(restore it or start a new run)")
 
 
 def load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -251,8 +317,10 @@ def load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-        return load_file(str(path)), meta
+        tensors = load_file(str(path))
     except FileNotFoundError:
         raise UserError(f"{path} does not exist") from None
     except (SafetensorError, OSError, ValueError) as e:
         raise UserError(f"{path} is not a readable safetensors file ({e}); it may be truncated") from None
+    verify_tensors(path, tensors, meta)
+    return tensors, meta
