@@ -24,31 +24,43 @@ import torch
 
 from modfl.core import plugins
 from modfl.core.federation import Federation, Hooks
+from modfl.core.checks import check_device, check_writable_dir
 from modfl.core.params import Param, resolve_params
-from modfl.core.rundir import RunDir, config_hash, load_toml
+from modfl.core.plan import build_context, plan_phase
+from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
+from modfl.core.threads import apply_threads, choose_threads
 from modfl.core.transport import ClientNode
 from modfl.errors import ConfigError, UserError
 
 DEFAULT_MODEL = "economicgrasp"
 DEFAULT_STRATEGY = "adaptive"
 
+# Limits that turn an absurd count into a one-line refusal instead of a hang or the kernel's OOM killer: every client
+# holds a model state in memory and a ledger row per module and phase, so memory is O(clients); 10,000 is far beyond
+# the paper's 20 and any in-process federation this machine class can hold.
+MAX_CLIENTS = 10_000
+MAX_ROUNDS = 1_000_000
+MAX_BUDGET_GB = 1e9          # an exabyte: anything above is "no budget", and 1e300 GB would overflow the byte count
+
 RUN_PARAMS: tuple[Param, ...] = (
     Param("name", str, "", "run name (default: <method>-<model>)"),
     Param("seed", int, 0, "run seed (model init, client sampling order, local shuffles)", min=0),
-    Param("rounds", int, 10, "communication rounds R", min=0),
-    Param("clients", int, 20, "number of clients n", min=1),
+    Param("rounds", int, 10, "communication rounds R", min=0, max=MAX_ROUNDS),
+    Param("clients", int, 20, "number of clients n", min=1, max=MAX_CLIENTS),
     Param("local_epochs", int, 1, "local epochs per phase (tau; two-phase: tau1 = tau2 unless set)", min=1),
     Param("eval_every", int, 1, "evaluate every k rounds (0: only at the end)", min=0),
     Param("budget_gb", float, None, "stop before the communication budget (GB = 1e9 bytes) would be exceeded",
-          min=0.0, nullable=True),
+          min=0.0, max=MAX_BUDGET_GB, nullable=True),
     Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1)"),
     Param("out", str, "runs", "directory that holds run directories"),
     Param("lr", float, 1e-3, "Adam learning rate (the paper's fixed 0.001)", min=0.0),
     Param("transport", str, "memory", "client transport plugin (memory, or an installed one; see modfl plugins)"),
+    Param("threads", int, 0, "CPU threads for training and evaluation (0: auto, the cores free when the run starts)",
+          min=0, max=1024),
 )
 # the transport cannot change the trajectory (replies are accumulated in client-id order whatever their arrival
 # order), so a run may be resumed on another one
-RESUME_MUTABLE = {"rounds", "eval_every", "budget_gb", "device", "transport"}
+RESUME_MUTABLE = {"rounds", "eval_every", "budget_gb", "device", "transport", "threads"}
 
 
 def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
@@ -118,6 +130,35 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     return resolved
 
 
+def check_config(config: dict) -> None:
+    """What can be checked of a resolved config without building anything: paths, device, name. Called before a run
+    directory is made, so a refused start leaves nothing behind."""
+    run = config["run"]
+    check_writable_dir(run["out"], "--out")
+    check_device(run["device"])
+    name = run["name"] or f"{config['strategy']['name']}-{config['model']['name']}"
+    if len(name) > MAX_NAME:
+        raise ConfigError(f"--name is {len(name)} characters; at most {MAX_NAME} (it becomes a directory name)")
+    tspec = plugins.load("tasks", config["task"]["name"])
+    if tspec.precheck is not None:   # e.g. the GPD task's data root layout, before any data is generated or read
+        tspec.precheck(**_knobs(config["task"]))
+
+
+def precheck_strategy(sspec, config: dict, model) -> None:
+    """Set up a copy of the strategy against the model's partition and plan its first phase, with placeholder sample
+    counts: a bad --zeta or --modules is refused before the task builds (or generates) any data."""
+    import copy
+    run = config["run"]
+    part = model.partition()
+    state = {k: v.detach() for k, v in model.state_dict().items()}
+    n = run["clients"]
+    ctx = build_context(part, state, n, {c: 1 for c in range(n)}, run["rounds"], run["local_epochs"], run["seed"])
+    probe = copy.deepcopy(sspec.factory(**_knobs(config["strategy"])))
+    probe.setup(ctx)
+    if run["rounds"] > 0:
+        plan_phase(ctx, probe.begin_round(0), where=f"strategy {probe.label()}, round 0")
+
+
 def _knobs(section: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in section.items() if k not in ("name", "preset")}
 
@@ -125,9 +166,11 @@ def _knobs(section: Mapping[str, Any]) -> dict[str, Any]:
 class Assembled:
     """Everything a run needs, built from a resolved config."""
 
-    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, remote=None):
+    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, remote=None,
+                 threads: int = 0):
         """`remote`: (transport factory(template) -> Transport, {client: enrolled samples}) for clients that run
-        elsewhere (a file drop): then no client is built here and no client data is read."""
+        elsewhere (a file drop): then no client is built here and no client data is read. `threads` > 0 overrides
+        the config's thread choice (a resumed auto run reuses the count it started with)."""
         self.config = config
         run = config["run"]
         mspec = plugins.load("models", config["model"]["name"])
@@ -135,15 +178,13 @@ class Assembled:
         tspec = plugins.load("tasks", config["task"]["name"])
         tspec_t = plugins.load("transports", run.get("transport", "memory"))
         device = run["device"]
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"--device {device}: CUDA is not available on this machine; use --device cpu")
-        try:
-            torch.device(device)
-        except RuntimeError:
-            raise ConfigError(f"--device {device!r} is not a torch device (try cpu or cuda)") from None
+        check_device(device)
+        self.threads = apply_threads(threads if threads else choose_threads(run.get("threads", 0)))
         seed = run["seed"]
         torch.manual_seed(seed)
         self.model = plugins.build_model(config["model"])[1].to(device)
+        # the strategy's own checks (zeta <= modules, known --modules) before the task, which may generate data
+        precheck_strategy(sspec, config, self.model)
         task_kwargs = _knobs(config["task"])
         hints = model_hints(mspec, self.model)
         if hints and _accepts(tspec.factory, "hints"):
@@ -215,6 +256,7 @@ def _identity(config: dict) -> dict:
 
 def start_run(config: dict, hooks: Hooks | None = None) -> tuple[Assembled, Path]:
     run = config["run"]
+    check_config(config)
     sspec_label = config["strategy"]["name"]
     name = run["name"] or f"{sspec_label}-{config['model']['name']}"
     date = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -239,10 +281,11 @@ def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any]
     run_dir, cfg_path = rd.path, rd.config
     if not cfg_path.exists():
         raise UserError(f"--resume {run_dir}: no config.toml there; is this a modfl run directory?")
-    if not rd.latest.exists():
-        raise UserError(f"--resume {run_dir}: the run has no checkpoint yet (it stopped before its first round "
-                        "completed); start it again instead")
+    # no latest.json: killed during round 0; Federation.resume starts it over (the untrained evaluation is kept)
+    info = read_json(rd.latest, "; the run cannot be resumed from it") if rd.latest.exists() else None
     stored = load_toml(cfg_path)
+    if not all(isinstance(stored.get(sec), dict) for sec in ("run", "model", "strategy")):
+        raise UserError(f"{cfg_path} is damaged: it lacks its [run], [model] or [strategy] table")
     for what in ("model", "strategy"):
         want = flags.get(what)
         have = stored.get(what, {}).get("name")
@@ -252,19 +295,28 @@ def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any]
     if flags.get("preset") and flags["preset"] != stored["model"].get("preset"):
         raise ConfigError(f"--resume {run_dir}: that run used preset {stored['model'].get('preset')!r}; "
                           "the preset cannot change on resume")
-    changed = {k: v for k, v in flags.items() if v is not None and k not in ("model", "strategy", "preset")
-               and stored["run"].get(k) != v}
+    by_name = {p.name: p for p in RUN_PARAMS}
+    changed = {k: by_name[k].coerce(v, f"--resume {run_dir}") if k in by_name else v for k, v in flags.items()
+               if v is not None and k not in ("model", "strategy", "preset") and stored["run"].get(k) != v}
     bad = sorted(set(changed) - RESUME_MUTABLE)
     if bad or extra:
         names = [f"--{k.replace('_', '-')}" for k in bad] + [f"--{k.replace('_', '-')}" for k in extra]
         raise ConfigError(f"--resume {run_dir}: {', '.join(names)} cannot change when resuming "
                           f"(only {', '.join('--' + k.replace('_', '-') for k in sorted(RESUME_MUTABLE))} can)")
+    done = int(info.get("next_round", 0)) if isinstance(info, dict) else 0
+    if "rounds" in changed and changed["rounds"] < done:
+        raise ConfigError(f"--resume {run_dir}: --rounds {changed['rounds']} is below the {done} rounds already "
+                          f"completed; give --rounds {done} or more")
     config = resolve_config({}, {}, cfg_path)
     for k, v in changed.items():
         config["run"][k] = v
-    asm = Assembled(config, rd, hooks)
+    check_device(config["run"]["device"])
+    # an auto thread count is kept from the run's start: the count can change float reduction order, and a resumed
+    # run ends bitwise like an uninterrupted one
+    threads = int(info.get("threads", 0) or 0) if isinstance(info, dict) and not config["run"]["threads"] else 0
+    asm = Assembled(config, rd, hooks, threads=threads)
     asm.federation.resume()
-    if changed:
+    if changed:  # only once the checkpoint has been restored and verified
         rd.write_config(config)
     return asm, run_dir
 

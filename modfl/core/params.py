@@ -6,6 +6,7 @@ validated here with one-line errors. Names are snake_case; the flag is the name 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
@@ -24,6 +25,8 @@ class Param:
     min: float | None = None
     max: float | None = None
     nullable: bool = False
+    #: floats: NaN and ±inf are refused unless a parameter says they mean something (a NaN lr trains garbage silently)
+    allow_nonfinite: bool = False
 
     @property
     def flag(self) -> str:
@@ -53,6 +56,8 @@ class Param:
                 if isinstance(value, bool):
                     raise ValueError
                 v = float(value)
+                if not self.allow_nonfinite and not math.isfinite(v):
+                    raise ConfigError(f"{where}: {self.flag} must be a finite number, got {value!r}")
             else:
                 v = str(value)
         except (TypeError, ValueError):

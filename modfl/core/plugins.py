@@ -83,6 +83,9 @@ class TaskSpec:
     #: config file still win
     run_defaults: dict = field(default_factory=dict)
     config: type | None = None
+    #: precheck(**knobs) raises a UserError for what the task can tell is wrong from its knobs alone (e.g. a data
+    #: root that lacks files); called before the run directory is made and before any data is generated or read
+    precheck: Callable[..., None] | None = None
 
     def __post_init__(self):
         _derive_params(self)

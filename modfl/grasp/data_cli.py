@@ -61,6 +61,10 @@ def synth(
 
     from modfl.grasp.synth.generate import preset_params, synth_into
 
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: exists and is not a folder; give an empty or new folder")
+    from modfl.core.checks import check_writable_dir
+    check_writable_dir(out, "--out")
     p = preset_params(preset, train_scenes=scenes, views=views, seed=seed, test_scenes=test_scenes)
     t0 = time.perf_counter()
     root = synth_into(out, p, procs=max(1, procs), progress=not quiet)

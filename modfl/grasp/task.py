@@ -153,6 +153,20 @@ class GPDTask(Task):
         return out
 
 
+def precheck(data_root: str = "", camera: str = "kinect", **_knobs) -> None:
+    """A given data root is checked (layout, and the first and last frame of each scene) before training starts:
+    a missing models/ or label file would otherwise fail minutes in. The synthetic benchmark is right by
+    construction. A root without any test scene cannot give the AP every run reports, so it is refused."""
+    if not data_root:
+        return
+    from modfl.grasp.rootcheck import check_root
+    rep = check_root(data_root, deep=False, cameras=(camera,))
+    rep.raise_if_bad()
+    if not any(s in layout.split_range(sp) for s in rep.scenes for sp in EVAL_SPLITS):
+        raise ConfigError(f"{data_root}: holds no test scene (seen 100-129, similar 130-159, novel 160-189), so no AP "
+                          "can be computed; add test scenes (e.g. modfl data synth --test-scenes N)")
+
+
 def build(num_clients: int, seed: int, hints: dict | None = None, **knobs) -> GPDTask:
     if knobs.get("partition", "iid") not in ("iid", "family"):
         raise ConfigError(f"--partition must be iid or family, not {knobs['partition']!r}")
@@ -163,6 +177,7 @@ PLUGIN = TaskSpec(
     name="gpd",
     description="6-DoF grasp pose detection on GraspNet-format data (synthetic by default), GraspNet AP evaluation",
     factory=build,
+    precheck=precheck,
     params=(
         Param("data_root", str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)"),
         Param("synth_preset", str, "default", "synthetic benchmark preset when no --data-root is given",

@@ -141,6 +141,10 @@ def evaluate_checkpoint(
         raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
     if batch_size < 1:
         raise UserError(f"--batch-size is {batch_size}; it must be ≥ 1")
+    if max_frames < 0:
+        raise UserError(f"--max-frames is {max_frames}; it must be ≥ 0 (0: every frame of the split)")
+    from modfl.core.checks import check_device
+    check_device(device)
     run_dir, weights = resolve_checkpoint(checkpoint)
     cfg = run_config(run_dir)
     data_root = data_root_of(run_dir, cfg, root)

@@ -143,6 +143,11 @@ def command(
     """GraspNet AP (percent) of a trained model (CHECKPOINT) or of a graspnetAPI dump (--dump DUMP --root ROOT)."""
     if top_k < 1:
         raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
+    if max_frames < 0:
+        raise UserError(f"--max-frames is {max_frames}; it must be ≥ 0 (0: every frame of the split)")
+    if json_out is not None and str(json_out) != "-":
+        from modfl.core.checks import check_output_file
+        check_output_file(json_out, "--json")   # before minutes of scoring, not after
     cam = camera.value if camera is not None else None
     if checkpoint is not None and dump is not None:
         raise UserError("give either CHECKPOINT (score a trained model) or --dump DUMP (score saved grasps), not both")
