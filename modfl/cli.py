@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
+import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -80,6 +81,7 @@ def train(
     seed: Optional[int] = typer.Option(None, help="run seed"),
     device: Optional[str] = typer.Option(None, help="torch device"),
     transport: Optional[str] = typer.Option(None, help="client transport plugin (default memory)"),
+    threads: Optional[int] = typer.Option(None, help="CPU threads (0 = auto: the cores free at the start)"),
     out_dir: Optional[str] = typer.Option(None, "--out", help="parent directory of run directories (default runs)"),
     name: Optional[str] = typer.Option(None, help="run name"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (a run's config.toml works)"),
@@ -92,13 +94,14 @@ def train(
         out.print(ctx.get_help())
         _plugin_help(strategy, model)
         raise typer.Exit(0)
+    global _run_dir
     from modfl.reporting.progress import RunDisplay
     from modfl.session import finish_run, resolve_config, resume_run, start_run
 
     extra = _parse_extra(list(ctx.args))     # the plugins' own options (--zeta, --modules, --phi, ...)
     flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
              "local_epochs": local_epochs, "budget_gb": budget_gb, "eval_every": eval_every, "seed": seed,
-             "device": device, "transport": transport, "out": out_dir, "name": name}
+             "device": device, "transport": transport, "out": out_dir, "name": name, "threads": threads}
     display = RunDisplay(out if not as_json else err, quiet=as_json)
     if resume is not None:
         if config is not None:
@@ -107,6 +110,7 @@ def train(
     else:
         cfg = resolve_config(flags, extra, config)
         asm, run_dir = start_run(cfg, hooks=display.hooks())
+    _run_dir = run_dir          # for the resume hint if the run is interrupted
     fed = asm.federation
     with display.live(total_rounds=fed.rounds, start_round=fed.state.next_round, clients=len(fed.client_ids)):
         fed.run()
@@ -247,25 +251,74 @@ def _mount_commands() -> None:
             app.add_typer(spec.typer_app, name=name, help=spec.description)
 
 
+_run_dir: Optional[Path] = None   # the run directory of the training in progress, if any
+
+
+def _error(msg: str) -> None:
+    err.print(f"[red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
+
+
+def _interrupted() -> int:
+    if _run_dir is not None:
+        err.print(escape(f"interrupted; the last completed round is checkpointed: resume with "
+                         f"modfl train --resume {_run_dir}"), highlight=False, soft_wrap=True)
+    else:
+        err.print("interrupted", highlight=False)
+    return 130
+
+
 def main() -> None:
+    # before torch (and its OpenMP runtime) loads: idle OpenMP workers sleep instead of spinning, which is what keeps
+    # a training step near its quiet time when another process shares the cores (docs/BENCHMARKS.md, loaded machine)
+    from modfl.core.threads import set_passive_wait_policy, threads_from_env
+    set_passive_wait_policy()
     _mount_commands()
+    threads_from_env()      # a client process started by a run uses the run's thread count
     try:
-        app(standalone_mode=False)
+        # standalone_mode=False: click returns the exit code of typer.Exit instead of exiting, so it is passed on
+        rc = app(standalone_mode=False)
     except UserError as e:
-        err.print(f"[red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        _error(str(e))
         sys.exit(e.exit_code)
     except typer.Exit as e:
         sys.exit(e.exit_code)
-    except typer.Abort:
-        err.print("aborted")
-        sys.exit(130)
-    except KeyboardInterrupt:
-        err.print("interrupted; resume with --resume RUN_DIR")
-        sys.exit(130)
+    except (typer.Abort, click.exceptions.Abort, KeyboardInterrupt):
+        sys.exit(_interrupted())
     except typer.TyperException as e:  # usage errors (bad option value, missing argument): one line, exit 2
         msg = e.format_message() if hasattr(e, "format_message") else str(e)
-        err.print(f"[red]error:[/] {escape(' '.join(msg.split()))}", highlight=False, soft_wrap=True)
+        _error(" ".join(msg.split()))
         sys.exit(getattr(e, "exit_code", 2) or 2)
+    except OSError as e:
+        line = os_error_line(e)
+        if line is None:      # not the machine's doing (a bad file descriptor, a socket error): a bug, keep it
+            raise
+        _error(line)
+        sys.exit(2)
+    if rc == 130:   # typer turns Ctrl-C into Exit(130), returned (not raised) when not standalone
+        _interrupted()
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+# what the machine or the user's paths can cause; anything else (EBADF, EINVAL, ...) points at a bug
+_ENVIRONMENT_ERRNOS = {"ENOSPC", "EDQUOT", "EACCES", "EPERM", "EROFS", "ENOTDIR", "EISDIR", "ENAMETOOLONG", "ENOENT",
+                       "EEXIST", "ENOTEMPTY", "EMFILE", "ENFILE", "ENOMEM", "EIO", "EXDEV", "ELOOP", "EBUSY"}
+
+
+def os_error_line(e: OSError) -> Optional[str]:
+    """One line for an OS error the user or the machine caused (full disk, permissions, a path that is a file), or
+    None for the rest."""
+    import errno as _errno
+    name = _errno.errorcode.get(e.errno or -1)
+    if name not in _ENVIRONMENT_ERRNOS:
+        return None
+    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+    msg = f"{where}: {e.strerror or name}" if where else (e.strerror or name)
+    if name in ("ENOSPC", "EDQUOT"):
+        hint = "free some space"
+        if _run_dir is not None:
+            hint += f", then resume with modfl train --resume {_run_dir} (the last completed round is kept)"
+        msg += f"; {hint}"
+    return msg
 
 
 if __name__ == "__main__":

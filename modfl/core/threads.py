@@ -1,0 +1,95 @@
+"""How many CPU threads a run uses, chosen so that a shared machine degrades gracefully.
+
+Measured on the 2-core box (docs/BENCHMARKS.md, "Loaded machine"): torch's default OpenMP pool spins its workers
+while it waits (OMP_WAIT_POLICY=ACTIVE behaviour), so beside one busy process an EconomicGrasp step with 2 threads
+took 11x its quiet time; with 1 thread, or with a passive wait policy, it stays near its quiet time. So:
+
+- `OMP_WAIT_POLICY=PASSIVE` is set before torch loads its OpenMP runtime (the CLI entry and `bin/modfl`; client
+  processes inherit the environment). It has to be set before the runtime starts: OpenMP reads it once.
+- `threads = 0` (the default, "auto") uses the cores that are actually free: the CPUs this process may run on
+  (`os.sched_getaffinity`) minus the other processes running right now (`/proc/stat` procs_running, the median of
+  a few samples over ~0.1 s; `/proc/loadavg` only where /proc/stat cannot be read), never fewer than 1. The instant
+  count, not the 1-minute load average: the average lags a minute behind a load that just started or stopped.
+
+Thread counts can change floating-point reduction order, so a run records the count it used and a resume of an
+auto run reuses it (bitwise-exact resume).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+ENV_THREADS = "MODFL_THREADS"
+
+
+def set_passive_wait_policy() -> bool:
+    """Ask OpenMP not to spin idle workers; True if it could still take effect (torch not yet imported)."""
+    import sys
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return "torch" not in sys.modules
+
+
+def usable_cpus() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _running_now(samples: int = 7, gap_s: float = 0.02) -> float | None:
+    """Median number of runnable processes besides this one (procs_running counts the reader itself)."""
+    vals = []
+    for i in range(samples):
+        try:
+            with open("/proc/stat", encoding="ascii") as f:
+                for line in f:
+                    if line.startswith("procs_running"):
+                        vals.append(int(line.split()[1]) - 1)
+                        break
+        except (OSError, ValueError):
+            return None
+        if i + 1 < samples:
+            time.sleep(gap_s)
+    if not vals:
+        return None
+    return float(sorted(vals)[len(vals) // 2])
+
+
+def _load_1min() -> float | None:
+    try:
+        with open("/proc/loadavg", encoding="ascii") as f:
+            return float(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def free_cores(cpus: int | None = None, running: float | None = None, load: float | None = None) -> int:
+    """Cores not used by other processes (at least 1). The arguments override the measurements (tests)."""
+    cpus = usable_cpus() if cpus is None else cpus
+    other = _running_now() if running is None else running
+    if other is None:
+        other = (_load_1min() if load is None else load) or 0.0
+    return max(1, min(cpus, int(round(cpus - other))))
+
+
+def choose_threads(requested: int) -> int:
+    """The thread count for a run: `requested` if > 0, else the free cores."""
+    return requested if requested > 0 else free_cores()
+
+
+def apply_threads(n: int) -> int:
+    """Set torch's intra-op thread count, and pass it to client processes started from here (they inherit the
+    environment); returns n."""
+    import torch
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    os.environ[ENV_THREADS] = str(n)
+    return n
+
+
+def threads_from_env() -> None:
+    """In a client process started by a run: use the thread count the run chose."""
+    v = os.environ.get(ENV_THREADS, "")
+    if v.isdigit() and int(v) > 0:
+        apply_threads(int(v))
