@@ -155,6 +155,8 @@ def command(
         raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
     if checkpoint is not None and str(checkpoint) == "-":
         raise UserError("`--json` is a flag and prints the report on stdout; drop the '-' (use --json-out FILE for a file)")
+    if max_frames < 0:
+        raise UserError(f"--max-frames is {max_frames}; it must be ≥ 0 (0: every frame of the split)")
     cam = camera.value if camera is not None else None
     if checkpoint is not None and dump is not None:
         raise UserError("give either CHECKPOINT (score a trained model) or --dump DUMP (score saved grasps), not both")
