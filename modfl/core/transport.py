@@ -67,6 +67,9 @@ class Transport(ABC):
     def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
         pass
 
+    def close(self) -> None:
+        """The run is over (`session.finish_run`): deliver what is still owed to the clients, release the engine."""
+
     def absent(self) -> tuple[int, ...]:
         """Participants of the last `run_phase` that the transport gave up on (a file-drop deadline reached with a
         quorum): the loop then aggregates over those who answered, weights renormalised. Empty: everyone must answer."""

@@ -1,0 +1,136 @@
+"""The generic modfl ClientApp: one `ClientNode` per Flower node, whatever the model plugin and strategy.
+
+A node learns the federation's resolved config from the server's hello (and keeps it in `context.state`), builds its
+`ClientNode` from it with the filedrop client's `build_node` (its partition from `node_config["partition-id"]`, or its
+own data from `node_config["data-root"]`), and from then on answers the server's messages: apply pending broadcasts,
+train a phase and reply with the update, hand over or restore its local state (checkpoints and resume).
+
+The local model state lives in `context.state` (Flower carries it from message to message, in simulation and in
+deployment) and, when `node_config["state-dir"]` names a directory, also on disk, so a restarted SuperNode continues
+from its own state. Building a node (model, task, data) is slow, so a process keeps the nodes it built; their tensors are
+replaced from `context.state` on every message, so which process serves a node never changes what it computes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+
+from modfl.engines.flower import require_flower
+
+require_flower()
+
+from flwr.app import ConfigRecord, Context, Message, RecordDict  # noqa: E402
+from flwr.clientapp import ClientApp  # noqa: E402
+
+from modfl.core.rundir import load_tensors, save_tensors  # noqa: E402
+from modfl.core.transport import ClientNode  # noqa: E402
+from modfl.engines.flower import wire  # noqa: E402
+from modfl.errors import UserError  # noqa: E402
+
+STATE_KEY = "modfl-state"
+CONFIG_KEY = "modfl-config"
+STATE_FILE = "flower_client_state.safetensors"
+
+# (config hash, partition id, data root, device) -> (node, its initial state); one process may serve several nodes
+_NODES: dict[tuple, tuple[ClientNode, dict[str, torch.Tensor]]] = {}
+
+
+def config_hash(config_json: str) -> str:
+    return hashlib.sha256(config_json.encode("utf-8")).hexdigest()[:16]
+
+
+def _node_config(context: Context) -> tuple[int, int | None, str | None, str | None, str | None]:
+    nc = context.node_config
+    if "partition-id" not in nc:
+        raise UserError("this SuperNode has no partition-id in its node config; start it with "
+                        "--node-config 'partition-id=I ...' (docs/flower.md)")
+    num = nc.get("num-partitions")
+    return (int(nc["partition-id"]), None if num is None else int(num), nc.get("data-root") or None,
+            nc.get("state-dir") or None, nc.get("device") or None)
+
+
+def _config(rec: ConfigRecord, context: Context) -> tuple[dict, str]:
+    """The federation's config: from this message (the hello) or from what the node kept of it."""
+    if "config" in rec:
+        text = str(rec["config"])
+        context.state[CONFIG_KEY] = ConfigRecord({"config": text})
+    elif CONFIG_KEY in context.state:
+        text = str(context.state[CONFIG_KEY]["config"])
+    else:
+        raise UserError("this node was never sent the federation's config (the server sends it in its hello); "
+                        "is the ServerApp a modfl one?")
+    h = config_hash(text)
+    if rec["config-hash"] != h:
+        raise UserError(f"message for federation config {rec['config-hash']}, but this node holds config {h}")
+    return json.loads(text), h
+
+
+def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None]:
+    from modfl.transports.filedrop.client import ClientData, build_node
+    config, h = _config(rec, context)
+    pid, num, root, state_dir, device = _node_config(context)
+    n = int(config["run"]["clients"])
+    if not 0 <= pid < n:
+        raise UserError(f"partition-id {pid} is outside this federation's clients 0..{n - 1}")
+    if root is None and num is not None and num != n:
+        raise UserError(f"node config says num-partitions={num}, but the federation has {n} clients")
+    device = device or config["run"]["device"]
+    key = (h, pid, root, device)
+    if key not in _NODES:
+        node = build_node(config, ClientData(root=root) if root else ClientData(shard=(pid, n)), device)
+        # the modfl client id is the partition id (it seeds the client's local updates), whatever data it holds
+        node.client_id = pid
+        _NODES[key] = (node, {k: v.clone() for k, v in node.state.items()})
+    node, initial = _NODES[key]
+    spath = Path(state_dir) / STATE_FILE if state_dir else None
+    if STATE_KEY in context.state:
+        node.state = wire.from_record(context.state[STATE_KEY])
+    elif spath is not None and spath.exists() and load_tensors(spath)[1].get("config_hash") == h:
+        node.state = load_tensors(spath)[0]    # a restarted SuperNode: its own state from disk
+    else:
+        node.state = {k: v.clone() for k, v in initial.items()}
+    return node, h, spath
+
+
+def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
+    """Answer one server message (the part of the ClientApp that needs no Flower runtime; tests call it directly)."""
+    if kind not in wire.KINDS:
+        raise UserError(f"unknown modfl message type {kind!r}")
+    rec = content["modfl"]
+    node, h, spath = _node(rec, context)
+    for b in wire.broadcasts_of(content):
+        node.receive(b)
+    if kind == wire.HELLO:
+        out = RecordDict({"modfl": ConfigRecord({"partition-id": node.client_id, "num-samples": node.num_samples})})
+    elif kind == wire.TRAIN:
+        down = wire.from_record(content["download"]) if "download" in content else {}
+        out = wire.reply_content(node.work(wire.parse_work(rec, down, node.client_id)))
+    elif kind == wire.STATE:
+        out = RecordDict({"state": wire.to_record(node.state)})
+    else:
+        if kind == wire.RESTORE:
+            node.receive(wire.from_record(content["state"]))
+        out = RecordDict({"modfl": ConfigRecord({"partition-id": node.client_id})})
+    context.state[STATE_KEY] = wire.to_record(node.state)
+    if spath is not None:
+        save_tensors(spath, node.state, {"config_hash": h, "client": str(node.client_id),
+                                         "format": "modfl-flower-client-state-1"})
+    return out
+
+
+app = ClientApp()
+
+
+def _answer(kind: str):
+    def fn(msg: Message, context: Context) -> Message:
+        return Message(handle(kind, msg.content, context), reply_to=msg)
+    return fn
+
+
+app.train()(_answer(wire.TRAIN))
+for _kind in (wire.HELLO, wire.STATE, wire.RESTORE, wire.APPLY):
+    app.query(_kind.split(".", 1)[1])(_answer(_kind))
