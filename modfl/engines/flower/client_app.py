@@ -71,8 +71,8 @@ def _config(rec: ConfigRecord, context: Context) -> tuple[dict, str]:
 
 def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None]:
     from modfl.transports.filedrop.client import ClientData, build_node
-    config, h = _config(rec, context)
     pid, num, root, state_dir, device = _node_config(context)
+    config, h = _config(rec, context)
     n = int(config["run"]["clients"])
     if not 0 <= pid < n:
         raise UserError(f"partition-id {pid} is outside this federation's clients 0..{n - 1}")

@@ -128,6 +128,7 @@ class FlowerTransport(Transport):
                                                                    config=json.loads(self.config_json)),
                                                wire.HELLO, node, "hello") for node in nodes}
         seen: dict[int, int] = {}
+        hello_rows = []
         for reply in self.grid.send_and_receive(list(msgs.values()), timeout=max(wait_s, 1.0)):
             node = reply.metadata.src_node_id
             if reply.has_error():
@@ -139,11 +140,14 @@ class FlowerTransport(Transport):
                                 "SuperNode its own partition-id")
             seen[pid] = node
             self.samples[pid] = int(rec["num-samples"])
+            hello_rows += self._rows(-1, -1, pid, wire.HELLO, "down", msgs[node].content)
+            hello_rows += self._rows(-1, -1, pid, wire.HELLO, "up", reply.content)
         missing = sorted(set(range(self.n)) - set(seen))
         if missing:
             raise UserError(f"no Flower node holds partition(s) {missing}; start SuperNodes with "
                             f"--node-config 'partition-id=I' for I in 0..{self.n - 1}")
         self.node_of = seen
+        self._log(hello_rows)
 
     # -- the Transport contract ------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:

@@ -9,9 +9,11 @@ drives the Grid from the ServerApp's lifetime exactly as the deployment ServerAp
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Mapping
 
@@ -43,8 +45,12 @@ class Simulation:
         backend = {"client_resources": {"num_cpus": cpus_per_client, "num_gpus": gpus_per_client},
                    "init_args": {"include_dashboard": False}}
         if not verbose:
-            # flwr logs every message at INFO (and run_simulation's deprecation at WARNING); modfl shows progress itself
+            # flwr logs every message at INFO (and run_simulation's deprecation at WARNING), Ray warns that a thread
+            # cannot take SIGTERM and about a future default; modfl shows its own progress
             logging.getLogger("flwr").setLevel(logging.ERROR)
+            logging.getLogger("ray").setLevel(logging.ERROR)
+            os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+            warnings.filterwarnings("ignore", category=FutureWarning, module=r"ray\.")
 
         def run() -> None:
             from flwr.simulation import run_simulation

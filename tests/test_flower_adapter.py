@@ -1,0 +1,218 @@
+"""The Flower adapter without Ray: wire records, the ClientApp's handler, and whole federations over a fake Grid
+(tests/flowerutil.py) that must equal the in-memory engine bitwise, with the same ledger and the message log agreeing
+with it byte for byte."""
+
+import csv
+from collections import Counter
+
+import pytest
+import torch
+
+pytest.importorskip("flwr")
+
+from flwr.app import ConfigRecord, Context, RecordDict  # noqa: E402
+
+from flowerutil import FakeGrid  # noqa: E402
+from modfl.core.transport import PhaseWork, Reply  # noqa: E402
+from modfl.engines import flower as flower_pkg  # noqa: E402
+from modfl.engines.flower import client_app, wire  # noqa: E402
+from modfl.engines.flower.server import LOG_FILE, FlowerTransport  # noqa: E402
+from modfl.errors import UserError  # noqa: E402
+from modfl.session import Assembled, resolve_config  # noqa: E402
+
+
+def _config(strategy="adaptive", clients=4, rounds=3, seed=1, **extra):
+    flags = {"strategy": strategy, "model": "toy", "clients": clients, "rounds": rounds, "seed": seed,
+             "eval_every": 0}
+    return resolve_config(flags, {"samples_per_client": 24, **extra}, None)
+
+
+def _pair(cfg, run_dir=None, grid=None):
+    """The same federation on the memory engine and on Flower over a fake grid; both run to the end."""
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+    n = cfg["run"]["clients"]
+    box = {}
+
+    def make(_state):
+        box["t"] = FlowerTransport(grid or FakeGrid(n), cfg, n, log_dir=run_dir)
+        return box["t"]
+
+    fl = Assembled(cfg, run_dir, remote=(make, {c: len(mem.task.client_dataset(c)) for c in range(n)}))
+    fl.federation.run()
+    box["t"].close()
+    return mem, fl, box["t"]
+
+
+def _equal(a, b):
+    return a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
+
+
+def test_work_record_round_trip_keeps_every_field():
+    for train_keys, upload in ((None, ("a.weight", "b.bias")), (("a.weight",), ()), ((), ("a.weight",))):
+        w = PhaseWork(3, 1, "partial", (2,), {"a.weight": torch.randn(2, 3)}, ("enc", "head"), train_keys, upload,
+                      2, upload_values=True)
+        back = wire.parse_work(wire.work_config(w, "h"), w.download, 2)
+        assert back == PhaseWork(3, 1, "partial", (2,), back.download, ("enc", "head"), train_keys, upload, 2, True)
+        assert torch.equal(back.download["a.weight"], w.download["a.weight"])
+
+
+def test_tensors_cross_as_npy_bytes_bitwise_and_byte_counts_match_the_ledger_rule():
+    ts = {"w": torch.randn(5, 7), "h": torch.randn(3).half(), "n": torch.tensor(7, dtype=torch.int64),
+          "nan": torch.tensor([float("nan"), float("inf")])}
+    rec = wire.to_record(ts)
+    back = wire.from_record(rec)
+    assert list(back) == list(ts)
+    assert all(back[k].dtype == ts[k].dtype and back[k].shape == ts[k].shape for k in ts)
+    assert all(torch.equal(back[k], ts[k]) for k in ("w", "h", "n"))
+    assert torch.isnan(back["nan"][0]) and torch.isinf(back["nan"][1])
+    assert wire.array_record_bytes(rec) == wire.tensor_bytes(ts) == 5 * 7 * 4 + 3 * 2 + 8 + 2 * 4
+    # Flower's own count adds the .npy header and key of every tensor
+    assert rec.count_bytes() > wire.tensor_bytes(ts)
+    back["w"].add_(1.0)                     # the received tensor owns its memory
+    with pytest.raises(UserError, match="bfloat16"):
+        wire.to_record({"b": torch.zeros(2, dtype=torch.bfloat16)})
+
+
+def test_reply_round_trip_and_wrong_keys_refused():
+    r = Reply(1, 24, {"a": torch.ones(2)}, 0.5, {"loss": 0.25, "steps": 3})
+    back = wire.parse_reply(wire.reply_content(r), 1, ("a",))
+    assert (back.client_id, back.num_samples, back.seconds) == (1, 24, 0.5)
+    assert back.metrics == {"loss": 0.25, "steps": 3} and isinstance(back.metrics["steps"], int)
+    with pytest.raises(UserError, match="wrong keys"):
+        wire.parse_reply(wire.reply_content(r), 1, ("a", "b"))
+
+
+def _hello(cfg, ctx):
+    import json
+    text = json.dumps(cfg, sort_keys=True)
+    return client_app.handle(wire.HELLO, wire.server_content(wire.HELLO, client_app.config_hash(text), config=cfg),
+                             ctx), client_app.config_hash(text)
+
+
+def _ctx(pid, n=4, **nc):
+    return Context(run_id=1, node_id=9, node_config={"partition-id": pid, "num-partitions": n, **nc},
+                   state=RecordDict(), run_config={})
+
+
+def test_client_keeps_its_state_in_context_and_on_disk(tmp_path):
+    cfg = _config()
+    ctx = _ctx(2, **{"state-dir": str(tmp_path / "c2")})
+    out, h = _hello(cfg, ctx)
+    assert out["modfl"]["partition-id"] == 2 and out["modfl"]["num-samples"] == 24
+    assert client_app.STATE_KEY in ctx.state
+    state0 = wire.from_record(ctx.state[client_app.STATE_KEY])
+    keys = [k for k, v in state0.items() if v.is_floating_point()]
+    # train every module the toy model has
+    from modfl.core import plugins
+    _, model = plugins.build_model(cfg["model"])
+    mods = tuple(model.partition().names)
+    w = PhaseWork(0, 0, "full", (2,), {}, mods, None, tuple(keys), 1)
+    rep = client_app.handle(wire.TRAIN, wire.server_content(wire.TRAIN, h, work=w), ctx)
+    upd = wire.parse_reply(rep, 2, keys)
+    state1 = wire.from_record(ctx.state[client_app.STATE_KEY])
+    assert all(torch.equal(upd.update[k], state1[k] - state0[k]) for k in keys)
+    assert any(not torch.equal(state1[k], state0[k]) for k in keys)
+    # another process serving this node (no cached node) starts from context.state, not from the initial model
+    client_app._NODES.clear()
+    st = client_app.handle(wire.STATE, wire.server_content(wire.STATE, h), ctx)
+    assert _equal(wire.from_record(st["state"]), state1)
+    # a restarted SuperNode (a fresh context) continues from its state directory
+    fresh = _ctx(2, **{"state-dir": str(tmp_path / "c2")})
+    fresh.state[client_app.CONFIG_KEY] = ctx.state[client_app.CONFIG_KEY]
+    st = client_app.handle(wire.STATE, wire.server_content(wire.STATE, h), fresh)
+    assert _equal(wire.from_record(st["state"]), state1)
+    # broadcasts ride on the next message and are applied before it is handled
+    bc = {keys[0]: torch.full_like(state1[keys[0]], 3.0)}
+    st = client_app.handle(wire.STATE, wire.server_content(wire.STATE, h, broadcasts=[bc]), ctx)
+    assert torch.equal(wire.from_record(st["state"])[keys[0]], bc[keys[0]])
+
+
+def test_client_refuses_what_it_cannot_serve():
+    cfg = _config()
+    with pytest.raises(UserError, match="partition-id"):
+        client_app.handle(wire.HELLO, RecordDict({"modfl": ConfigRecord({"config-hash": "x"})}),
+                          Context(run_id=1, node_id=9, node_config={}, state=RecordDict(), run_config={}))
+    with pytest.raises(UserError, match="never sent"):
+        client_app.handle(wire.STATE, wire.server_content(wire.STATE, "x"), _ctx(0))
+    with pytest.raises(UserError, match="outside"):
+        _hello(cfg, _ctx(4))
+    with pytest.raises(UserError, match="num-partitions"):
+        _hello(cfg, _ctx(0, n=3))
+    ctx = _ctx(0)
+    _hello(cfg, ctx)
+    with pytest.raises(UserError, match="config"):
+        client_app.handle(wire.STATE, wire.server_content(wire.STATE, "another"), ctx)
+
+
+@pytest.mark.parametrize("strategy,extra", [("fedavg", {}), ("adaptive", {"zeta": 2}), ("fedlama", {"phi": 2}),
+                                            ("static", {"modules": "2"})])
+def test_federation_over_flower_messages_equals_memory_engine(strategy, extra, tmp_path):
+    cfg = _config(strategy, **extra)
+    mem, fl, tr = _pair(cfg, run_dir=tmp_path)
+    assert _equal(mem.federation.global_state, fl.federation.global_state)
+    assert mem.federation.ledger.to_csv() == fl.federation.ledger.to_csv()
+    # the message log's tensor payloads are the ledger's bytes, per round x phase x client x direction
+    logged = Counter()
+    for row in csv.DictReader((tmp_path / LOG_FILE).open()):
+        if row["record"] in ("download", "update") or row["record"].startswith("broadcast-"):
+            logged[(int(row["round"]), int(row["phase_index"]), int(row["client"]), row["direction"])] += \
+                int(row["tensor_bytes"])
+    ledger = Counter()
+    for row in mem.federation.ledger.rows:
+        ledger[(row.round, row.phase_index, row.client, row.direction)] += row.bytes
+    assert logged == +ledger and sum(ledger.values()) == mem.federation.ledger.total() > 0
+    # every node ended on what the memory engine's clients hold (the last broadcast was delivered at close)
+    states = {c: wire.from_record(ctx.state[client_app.STATE_KEY]) for c, ctx in
+              enumerate(tr.grid.contexts.values())}
+    assert all(_equal(states[c], mem.transport.client_states()[c]) for c in states)
+
+
+def test_iso_and_resume_use_the_clients_states(tmp_path):
+    cfg = _config("iso", rounds=2)
+    mem, fl, _ = _pair(cfg)
+    assert fl.federation.state.last_eval == mem.federation.state.last_eval
+    # resume: a new transport (fresh nodes) gets the checkpointed client states back
+    cfg = _config("adaptive", rounds=3)
+    cfg["run"]["rounds"] = 2
+    n = 4
+    first = Assembled(cfg, tmp_path, remote=(lambda s: FlowerTransport(FakeGrid(n), cfg, n), {c: 24 for c in range(n)}))
+    first.federation.run()
+    cfg3 = _config("adaptive", rounds=3)
+    cont = Assembled(cfg3, tmp_path, remote=(lambda s: FlowerTransport(FakeGrid(n), cfg3, n), {c: 24 for c in range(n)}))
+    assert cont.federation.resume() == 2
+    cont.federation.run()
+    straight = Assembled(cfg3, None)
+    straight.federation.run()
+    assert _equal(cont.federation.global_state, straight.federation.global_state)
+
+
+def test_client_failure_is_one_line_naming_the_client():
+    cfg = _config("fedavg", rounds=1)
+    grid = FakeGrid(4)
+    tr = FlowerTransport(grid, cfg, 4)
+    w = PhaseWork(0, 0, "full", (0, 1), {}, ("nope",), None, ("not.a.key",), 1)
+    with pytest.raises(UserError) as e:
+        list(tr.run_phase(w))
+    assert "client" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_too_few_nodes_and_duplicate_partitions_are_refused():
+    cfg = _config("fedavg", rounds=1)
+    with pytest.raises(UserError, match="only 3 of 4"):
+        FlowerTransport(FakeGrid(3), cfg, 4, wait_nodes_s=0.0, poll_s=0.0)
+    grid = FakeGrid(4, node_config={3: {"partition-id": 2}})
+    with pytest.raises(UserError, match="both say partition-id=2"):
+        FlowerTransport(grid, cfg, 4)
+
+
+def test_missing_extra_is_one_line_with_the_install_command(monkeypatch):
+    import importlib.util
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    with pytest.raises(UserError) as e:
+        flower_pkg.require_flower(simulation=True)
+    assert "pip install 'modfl[flower]'" in str(e.value) and "ray" in str(e.value) and "\n" not in str(e.value)
+    from modfl.engines.flower.plugin import PLUGIN
+    with pytest.raises(UserError, match="modfl\\[flower\\]"):
+        PLUGIN.factory([], context=None)
