@@ -11,7 +11,7 @@ import importlib.util
 
 from modfl.errors import UserError
 
-INSTALL_HINT = "pip install 'modfl[flower]' (or bin/bootstrap --flower)"
+INSTALL_HINT = "pip install 'modfl[flower]' (bin/bootstrap installs it unless MODFL_NO_FLOWER=1)"
 
 
 def require_flower(simulation: bool = False) -> None:
