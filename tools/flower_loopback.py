@@ -1,0 +1,200 @@
+"""A Flower deployment on this machine: SuperLink + SuperNodes on 127.0.0.1 with TLS and SuperNode authentication,
+running a short modfl run through `flwr run` (docs/flower.md, "Loopback deployment").
+
+Everything lives in one work directory: a private CA and the SuperLink's certificate (for 127.0.0.1 and localhost),
+one P-384 key pair per SuperNode (registered with the SuperLink before the node starts), `FLWR_HOME` with the
+connection, each node's state directory, the modfl config and the run directory. Every process this script starts is
+stopped by its own id when the run ends or fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+APP = ROOT / "modfl" / "engines" / "flower" / "app"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_certificates(d: Path) -> None:
+    """A CA, and a server certificate signed by it for 127.0.0.1 / localhost (what the SuperLink presents)."""
+    import ipaddress
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+    now = dt.datetime.now(dt.timezone.utc)
+    ca_key = ec.generate_private_key(ec.SECP384R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "modfl loopback CA")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+          .not_valid_after(now + dt.timedelta(days=2))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP384R1())
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")]))
+            .issuer_name(ca_name).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=2))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    pem = serialization.Encoding.PEM
+    (d / "ca.crt").write_bytes(ca.public_bytes(pem))
+    (d / "server.pem").write_bytes(cert.public_bytes(pem))
+    (d / "server.key").write_bytes(key.private_bytes(pem, serialization.PrivateFormat.TraditionalOpenSSL,
+                                                     serialization.NoEncryption()))
+    (d / "server.key").chmod(0o600)
+
+
+def make_node_key(d: Path, name: str) -> tuple[Path, Path]:
+    """A SuperNode's P-384 key pair in OpenSSH format (what flower-supernode and `flwr supernode register` read)."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    key = ec.generate_private_key(ec.SECP384R1())
+    priv, pub = d / f"{name}.key", d / f"{name}.pub"
+    priv.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.OpenSSH,
+                                       serialization.NoEncryption()))
+    priv.chmod(0o600)
+    pub.write_bytes(key.public_key().public_bytes(serialization.Encoding.OpenSSH,
+                                                  serialization.PublicFormat.OpenSSH))
+    return priv, pub
+
+
+def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path, model: str) -> None:
+    path.write_text(f"""[run]
+name = "loopback"
+seed = 0
+rounds = {rounds}
+clients = {clients}
+out = "{out}"
+
+[model]
+name = "{model}"
+
+[strategy]
+name = "{strategy}"
+
+[task]
+name = "{'toy' if model == 'toy' else 'gpd'}"
+""")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", type=Path, default=None, help="keep everything here (default: a temp directory)")
+    ap.add_argument("--clients", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--strategy", default="adaptive")
+    ap.add_argument("--model", default="toy")
+    ap.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
+    args = ap.parse_args()
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="modfl-flower-loopback-"))
+    work.mkdir(parents=True, exist_ok=True)
+    home, certs = work / "flwr-home", work / "certs"
+    for d in (home, certs):
+        d.mkdir(exist_ok=True)
+    env = dict(os.environ, FLWR_HOME=str(home), FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION="1",
+               PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    make_certificates(certs)
+    port = _free_port()
+    link = f"127.0.0.1:{port}"
+    (home / "config.toml").write_text(f"""[superlink]
+default = "loopback"
+
+[superlink.loopback]
+address = "{link}"
+root-certificates = "{certs / 'ca.crt'}"
+""")
+    procs: list[subprocess.Popen] = []
+    logs = work / "logs"
+    logs.mkdir(exist_ok=True)
+    t0 = time.monotonic()
+
+    def start(name: str, cmd: list[str]) -> subprocess.Popen:
+        f = (logs / f"{name}.log").open("w")
+        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=work, start_new_session=True)
+        procs.append(p)
+        print(f"[loopback] started {name} (pid {p.pid}), log {logs / (name + '.log')}", flush=True)
+        return p
+
+    def flwr(*a: str, check=True, timeout=300) -> subprocess.CompletedProcess:
+        r = subprocess.run([str(BIN / "flwr"), *a], env=env, cwd=work, capture_output=True, text=True,
+                           timeout=timeout)
+        if check and r.returncode != 0:
+            raise SystemExit(f"[loopback] flwr {' '.join(a)} failed: {(r.stderr or r.stdout).strip()[-2000:]}")
+        return r
+
+    try:
+        start("superlink", [str(BIN / "flower-superlink"), "--host", "127.0.0.1", "--port", str(port),
+                            "--ssl-ca-certfile", str(certs / "ca.crt"), "--ssl-certfile", str(certs / "server.pem"),
+                            "--ssl-keyfile", str(certs / "server.key"), "--enable-supernode-auth",
+                            "--disable-runtime-dependency-installation"])
+        # the SuperLink is up once its Control API answers (a node list over TLS)
+        deadline = time.monotonic() + 180
+        while flwr("supernode", "list", "loopback", check=False, timeout=60).returncode != 0:
+            if time.monotonic() > deadline or procs[0].poll() is not None:
+                raise SystemExit(f"[loopback] the SuperLink did not come up; see {logs / 'superlink.log'}")
+            time.sleep(2)
+        for i in range(args.clients):
+            priv, pub = make_node_key(certs, f"node{i}")
+            # node authentication: only registered public keys may connect
+            flwr("supernode", "register", str(pub), "loopback")
+            state = work / "nodes" / f"node{i}"
+            state.mkdir(parents=True, exist_ok=True)
+            start(f"supernode{i}", [str(BIN / "flower-supernode"), "--superlink", link,
+                                    "--root-certificates", str(certs / "ca.crt"),
+                                    "--auth-supernode-private-key", str(priv), "--port", str(_free_port()),
+                                    "--node-config", f'partition-id={i} num-partitions={args.clients} '
+                                                     f'state-dir="{state}"'])
+        cfg = work / "modfl.toml"
+        modfl_config(cfg, args.clients, args.rounds, args.strategy, work / "runs", args.model)
+        print(f"[loopback] flwr run ({args.clients} SuperNodes, {args.strategy}, {args.rounds} round(s))", flush=True)
+        r = flwr("run", str(APP), "loopback", "--run-config", f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300',
+                 "--stream", check=False, timeout=args.timeout)
+        (logs / "flwr-run.log").write_text(r.stdout + r.stderr)
+        summaries = sorted((work / "runs").glob("*/summary.json"))
+        if r.returncode != 0 or not summaries:
+            print(f"[loopback] the run did not finish (flwr run exit {r.returncode}); logs in {logs}", file=sys.stderr)
+            print((r.stdout + r.stderr)[-3000:], file=sys.stderr)
+            return 1
+        s = json.loads(summaries[-1].read_text())
+        print(f"[loopback] done in {time.monotonic() - t0:.0f} s: {s['rounds_completed']} round(s), "
+              f"{s['bytes_total']} payload bytes, run directory {summaries[-1].parent}")
+        print(json.dumps({"run_dir": str(summaries[-1].parent), "wall_s": time.monotonic() - t0,
+                          "summary": s}), flush=True)
+        return 0
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in reversed(procs):
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        if args.workdir is None and os.environ.get("MODFL_KEEP_LOOPBACK") != "1":
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
