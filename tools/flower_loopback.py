@@ -65,6 +65,23 @@ def make_certificates(d: Path) -> None:
     (d / "server.key").chmod(0o600)
 
 
+def check_tls(host: str, port: int, ca: Path) -> dict:
+    """What a client sees at the SuperLink's port: a TLS handshake that verifies against our CA, and no answer to
+    plain HTTP (so nothing is served unencrypted)."""
+    import ssl
+    ctx = ssl.create_default_context(cafile=str(ca))
+    with socket.create_connection((host, port), timeout=10) as raw, ctx.wrap_socket(raw, server_hostname=host) as tls:
+        verified = tls.version()
+    with socket.create_connection((host, port), timeout=10) as raw:
+        raw.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")
+        raw.settimeout(5)
+        try:
+            answer = raw.recv(64)
+        except (socket.timeout, ConnectionError):
+            answer = b""
+    return {"tls_version": verified, "plain_http_answered": answer.startswith(b"HTTP/")}
+
+
 def make_node_key(d: Path, name: str) -> tuple[Path, Path]:
     """A SuperNode's P-384 key pair in OpenSSH format (what flower-supernode and `flwr supernode register` read)."""
     from cryptography.hazmat.primitives import serialization
@@ -79,23 +96,20 @@ def make_node_key(d: Path, name: str) -> tuple[Path, Path]:
     return priv, pub
 
 
-def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path, model: str) -> None:
-    path.write_text(f"""[run]
-name = "loopback"
-seed = 0
-rounds = {rounds}
-clients = {clients}
-out = "{out}"
-
-[model]
-name = "{model}"
-
-[strategy]
-name = "{strategy}"
-
-[task]
-name = "{'toy' if model == 'toy' else 'gpd'}"
-""")
+def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path, model: str, preset: str,
+                 opts: list[str]) -> None:
+    """The run's resolved config (what `modfl train` with the same options would run), as the ServerApp reads it."""
+    from modfl.core.rundir import dump_toml
+    from modfl.session import resolve_config
+    flags = {"model": model, "strategy": strategy, "clients": clients, "rounds": rounds, "seed": 0, "out": str(out),
+             "name": "loopback", "eval_every": 0, "preset": preset or None}
+    extra = {}
+    for o in opts:
+        k, _, v = o.lstrip("-").partition("=")
+        extra[k.replace("-", "_")] = v
+    cfg = resolve_config(flags, extra, None)
+    cfg["run"]["transport"] = "flower"
+    path.write_text(dump_toml(cfg))
 
 
 def main() -> int:
@@ -105,6 +119,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--strategy", default="adaptive")
     ap.add_argument("--model", default="toy")
+    ap.add_argument("--preset", default="")
+    ap.add_argument("--opt", action="append", default=[], help="a modfl train option, e.g. --opt=--scenes-per-client=1")
     ap.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="modfl-flower-loopback-"))
@@ -155,6 +171,9 @@ root-certificates = "{certs / 'ca.crt'}"
             if time.monotonic() > deadline or procs[0].poll() is not None:
                 raise SystemExit(f"[loopback] the SuperLink did not come up; see {logs / 'superlink.log'}")
             time.sleep(2)
+        tls = check_tls("127.0.0.1", port, certs / "ca.crt")
+        print(f"[loopback] SuperLink speaks {tls['tls_version']} (verified against the generated CA); plain HTTP "
+              f"{'ANSWERED' if tls['plain_http_answered'] else 'refused'}", flush=True)
         for i in range(args.clients):
             priv, pub = make_node_key(certs, f"node{i}")
             # node authentication: only registered public keys may connect
@@ -167,7 +186,7 @@ root-certificates = "{certs / 'ca.crt'}"
                                     "--node-config", f'partition-id={i} num-partitions={args.clients} '
                                                      f'state-dir="{state}"'])
         cfg = work / "modfl.toml"
-        modfl_config(cfg, args.clients, args.rounds, args.strategy, work / "runs", args.model)
+        modfl_config(cfg, args.clients, args.rounds, args.strategy, work / "runs", args.model, args.preset, args.opt)
         print(f"[loopback] flwr run ({args.clients} SuperNodes, {args.strategy}, {args.rounds} round(s))", flush=True)
         r = flwr("run", str(APP), "loopback", "--run-config", f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300',
                  "--stream", check=False, timeout=args.timeout)
@@ -180,8 +199,9 @@ root-certificates = "{certs / 'ca.crt'}"
         s = json.loads(summaries[-1].read_text())
         print(f"[loopback] done in {time.monotonic() - t0:.0f} s: {s['rounds_completed']} round(s), "
               f"{s['bytes_total']} payload bytes, run directory {summaries[-1].parent}")
-        print(json.dumps({"run_dir": str(summaries[-1].parent), "wall_s": time.monotonic() - t0,
-                          "summary": s}), flush=True)
+        registered = flwr("supernode", "list", "loopback", "--format", "json", check=False, timeout=60).stdout
+        print(json.dumps({"run_dir": str(summaries[-1].parent), "wall_s": time.monotonic() - t0, "tls": tls,
+                          "summary": s, "supernodes": registered}), flush=True)
         return 0
     finally:
         for p in reversed(procs):
