@@ -216,3 +216,20 @@ def test_missing_extra_is_one_line_with_the_install_command(monkeypatch):
     from modfl.engines.flower.plugin import PLUGIN
     with pytest.raises(UserError, match="modfl\\[flower\\]"):
         PLUGIN.factory([], context=None)
+
+
+def test_cli_without_the_extra_says_how_to_install_it(tmp_path):
+    import subprocess
+    import sys
+    # a Python where flwr and ray cannot be found, as after a plain `pip install modfl`
+    code = ("import importlib.util, sys\n"
+            "real = importlib.util.find_spec\n"
+            "importlib.util.find_spec = lambda n, *a: None if n.split('.')[0] in ('flwr', 'ray') else real(n, *a)\n"
+            "sys.argv = ['modfl', 'train', '--model', 'toy', '--clients', '2', '--rounds', '1', '--transport', "
+            f"'flower', '--out', {str(tmp_path)!r}]\n"
+            "from modfl.cli import main\nmain()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "pip install 'modfl[flower]'" in lines[0], r.stderr
+    assert not any(tmp_path.iterdir()), "no run directory is left behind"
