@@ -273,8 +273,8 @@ def finish_run(asm: Assembled, run_dir: Path) -> dict:
     """Everything a run writes once its rounds are done: final model and ledger, summary.json, plots; the summary."""
     from modfl.reporting.plots import write_plots
     fed = asm.federation
+    fed.save_final()            # first: iso's final client models come from the transport
     asm.transport.close()       # e.g. Flower delivers the last broadcast and ends its simulation
-    fed.save_final()
     summary = fed.summary()
     summary.update({"model": asm.config["model"]["name"], "preset": asm.config["model"]["preset"],
                     "run_dir": str(run_dir)})

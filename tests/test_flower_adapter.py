@@ -169,9 +169,21 @@ def test_federation_over_flower_messages_equals_memory_engine(strategy, extra, t
 
 
 def test_iso_and_resume_use_the_clients_states(tmp_path):
+    from modfl.session import finish_run
     cfg = _config("iso", rounds=2)
-    mem, fl, _ = _pair(cfg)
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+    n = 4
+    (tmp_path / "iso").mkdir()
+    fl = Assembled(cfg, tmp_path / "iso", remote=(lambda s: FlowerTransport(FakeGrid(n), cfg, n), {c: 24 for c in range(n)}))
+    fl.federation.run()
     assert fl.federation.state.last_eval == mem.federation.state.last_eval
+    # the run's end as modfl train does it: iso's final client models are pulled before the transport closes
+    finish_run(fl, tmp_path / "iso")
+    from safetensors.torch import load_file
+    clients = load_file(str(tmp_path / "iso" / "final_clients.safetensors"))
+    assert _equal({k.split("/", 1)[1]: v for k, v in clients.items() if k.startswith("3/")},
+                  mem.transport.client_states()[3])
     # resume: a new transport (fresh nodes) gets the checkpointed client states back
     cfg = _config("adaptive", rounds=3)
     cfg["run"]["rounds"] = 2
