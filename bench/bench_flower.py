@@ -1,7 +1,7 @@
 """Per-phase overhead of modfl on Flower against the in-memory engine, same run on each engine.
 
     .venv/bin/python bench/bench_flower.py [--model toy] [--clients 4] [--rounds 3] [--strategy adaptive]
-        [--engines memory,flower,loopback] [--opt --scenes-per-client=1 ...]
+        [--engines memory,flower,loopback] [--opt=--scenes-per-client --opt=1 ...] [--flower-opt=...]
 
 Each engine runs `modfl train` (memory, flower = the Simulation Engine on Ray) or `bin/flower-loopback` (a SuperLink
 and one SuperNode per client on 127.0.0.1 with TLS and node auth) as its own process, from the same seed and config.
@@ -42,7 +42,8 @@ def run_engine(engine: str, args, out: Path) -> dict:
     else:
         cmd = [str(BIN / "modfl"), "train", "--model", args.model, "--preset", args.preset, "--clients",
                str(args.clients), "--rounds", str(args.rounds), "--strategy", args.strategy, "--seed", "0",
-               "--eval-every", "0", "--transport", engine, "--out", str(out), "--name", engine, "--json", *args.opt]
+               "--eval-every", "0", "--transport", engine, "--out", str(out), "--name", engine, "--json", *args.opt,
+               *(args.flower_opt if engine == "flower" else [])]
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
@@ -65,6 +66,8 @@ def main() -> None:
     ap.add_argument("--strategy", default="adaptive")
     ap.add_argument("--engines", default="memory,flower")
     ap.add_argument("--opt", action="append", default=[], help="extra modfl train option, e.g. --opt=--tau1=1")
+    ap.add_argument("--flower-opt", action="append", default=[],
+                    help="an option for the flower engine only, e.g. --flower-opt=--cpus-per-client=2")
     args = ap.parse_args()
     if not args.preset:
         args.preset = "tiny" if args.model == "toy" else "paper"
