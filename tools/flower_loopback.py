@@ -103,10 +103,18 @@ def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path
     from modfl.session import resolve_config
     flags = {"model": model, "strategy": strategy, "clients": clients, "rounds": rounds, "seed": 0, "out": str(out),
              "name": "loopback", "eval_every": 0, "preset": preset or None}
-    extra = {}
+    # options as modfl train takes them: "--name=value" or "--name" followed by "value"
+    extra, key = {}, None
     for o in opts:
-        k, _, v = o.lstrip("-").partition("=")
-        extra[k.replace("-", "_")] = v
+        if key is not None:
+            extra[key], key = o, None
+        elif "=" in o:
+            k, _, v = o.lstrip("-").partition("=")
+            extra[k.replace("-", "_")] = v
+        else:
+            key = o.lstrip("-").replace("-", "_")
+    if key is not None:
+        raise SystemExit(f"[loopback] option --{key} has no value")
     cfg = resolve_config(flags, extra, None)
     cfg["run"]["transport"] = "flower"
     path.write_text(dump_toml(cfg))
