@@ -115,8 +115,9 @@ def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path
             key = o.lstrip("-").replace("-", "_")
     if key is not None:
         raise SystemExit(f"[loopback] option --{key} has no value")
+    # resolved for the memory transport (no [transport] options), so the run's config.toml also re-runs in memory;
+    # the ServerApp records transport = "flower" in [run]
     cfg = resolve_config(flags, extra, None)
-    cfg["run"]["transport"] = "flower"
     path.write_text(dump_toml(cfg))
 
 
