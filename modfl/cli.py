@@ -288,7 +288,7 @@ def main() -> None:
         sys.exit(e.exit_code)
     except (typer.Abort, click.exceptions.Abort, KeyboardInterrupt):
         sys.exit(_interrupted())
-    except typer.TyperException as e:  # usage errors (bad option value, missing argument): one line, exit 2
+    except click.exceptions.ClickException as e:  # usage errors (bad option value, missing argument): one line, exit 2
         msg = e.format_message() if hasattr(e, "format_message") else str(e)
         _error(" ".join(msg.split()))
         sys.exit(getattr(e, "exit_code", 2) or 2)

@@ -109,6 +109,9 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
 
     sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
     given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
+    if flags.get("transport") and flags["transport"] != base["run"].get("transport", flags["transport"]):
+        # the file's [transport] options belong to the transport it named; another one starts from its own defaults
+        given["transport"] = {}
     for name, value in extra.items():
         for sec, params in sections.items():
             if any(p.name == name for p in params):

@@ -254,8 +254,8 @@ def _bad_cases(tmp: Path) -> list[tuple[list[str], str]]:
         (["train", "--config", str(tmp)], "is a directory"),
         ([*toy, "--device", "cuda", "--out", str(tmp)] if not _cuda() else [*toy, "--device", "cuda:99"], "CUDA"),
         (["eval", str(tmp), "--device", "cuda"] if not _cuda() else ["eval", str(tmp), "--device", "cuda:99"], "CUDA"),
-        (["eval", str(tmp), "--json", str(tmp)], "is a directory"),
-        (["eval", str(tmp), "--json", str(afile / "r.json")], "is a file"),
+        (["eval", str(tmp), "--json-out", str(tmp)], "is a directory"),
+        (["eval", str(tmp), "--json-out", str(afile / "r.json")], "is a file"),
         (["data", "synth", "--out", str(afile)], "not a folder"),
         (["train", "--model", "toy", "--clients", "100000000", "--out", str(tmp)], "--clients must be <= 10000"),
     ]

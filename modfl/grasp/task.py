@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 from torch import nn
 
-from modfl.core.params import Param
+from modfl.core.params import Configurable, Knob
 from modfl.core.plugins import TaskSpec
 from modfl.core.task import Task
 from modfl.errors import ConfigError
@@ -56,24 +56,34 @@ class PhaseSeededFrames:
         return self.frames[i]
 
 
-class GPDTask(Task):
+class GPDTask(Task, Configurable):
     splits = EVAL_SPLITS
     primary_metric = "AP"
+    config_where = "task gpd"
+    # the task's parameters, declared once: flags, config keys and validation derive from these knobs
+    data_root = Knob(str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)")
+    synth_preset = Knob(str, "default", "synthetic benchmark preset when no --data-root is given",
+                        choices=("ci", "default", "benchmark"))
+    scenes_per_client = Knob(int, 0, "train scenes per client (0: all train scenes split evenly)", min=0)
+    partition = Knob(str, "iid", "client partition: iid or family (non-IID by object family)", choices=("iid", "family"))
+    camera = Knob(str, layout.DEFAULT_CAMERA, "camera", choices=layout.CAMERAS)
+    num_points = Knob(int, 0, "points sampled per frame (0: the model's)", min=0)
+    top_k = Knob(int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1)
+    batch_size = Knob(int, 2, "local batch size (scenes)", min=1)
+    augment = Knob(bool, True, "x-flip and rotation augmentation of training frames")
+    contacts = Knob(str, "sdf", "force-closure contacts: sdf (graspnetAPI's, comparable to published AP) or mesh "
+                    "(exact raycast)", choices=("sdf", "mesh"))
+    eval_frames = Knob(int, 0, "evaluate only the first N frames of each split (0: all)", min=0)
 
-    def __init__(self, num_clients: int, seed: int, data_root: str = "", synth_preset: str = "default",
-                 scenes_per_client: int = 0, partition: str = "iid", camera: str = layout.DEFAULT_CAMERA,
-                 num_points: int = 0, top_k: int = 50, batch_size: int = 2, augment: bool = True, eval_frames: int = 0,
-                 contacts: str = "sdf", hints: dict | None = None):
+    def __init__(self, num_clients: int, seed: int, hints: dict | None = None, **knobs):
+        self.configure(knobs)
+        data_root, synth_preset, scenes_per_client = self.data_root, self.synth_preset, self.scenes_per_client
+        partition, camera, augment = self.partition, self.camera, self.augment
         hints = hints or {}
-        self.batch_size = batch_size
-        self.top_k = top_k
-        self.contacts = contacts
-        self.camera = camera
-        self.num_points = num_points or int(hints.get("num_points", 20000))
+        self.num_points = self.num_points or int(hints.get("num_points", 20000))
         self._collate = hints.get("collate")
         # which training labels the model reads (the reader's label_format; EconomicGrasp's unless the model says)
         self.label_format = str(hints.get("label_format", "economic"))
-        self.eval_frames = eval_frames
         if data_root:
             self.root = Path(data_root)
             self.source = {"data_root": str(self.root)}
@@ -171,8 +181,6 @@ def precheck(data_root: str = "", camera: str = "kinect", **_knobs) -> None:
 
 
 def build(num_clients: int, seed: int, hints: dict | None = None, **knobs) -> GPDTask:
-    if knobs.get("partition", "iid") not in ("iid", "family"):
-        raise ConfigError(f"--partition must be iid or family, not {knobs['partition']!r}")
     return GPDTask(num_clients, seed, hints=hints, **knobs)
 
 
@@ -180,23 +188,8 @@ PLUGIN = TaskSpec(
     name="gpd",
     description="6-DoF grasp pose detection on GraspNet-format data (synthetic by default), GraspNet AP evaluation",
     factory=build,
+    config=GPDTask,           # the parameters are GPDTask's knobs
     precheck=precheck,
-    params=(
-        Param("data_root", str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)"),
-        Param("synth_preset", str, "default", "synthetic benchmark preset when no --data-root is given",
-              choices=("ci", "default", "benchmark")),
-        Param("scenes_per_client", int, 0, "train scenes per client (0: all train scenes split evenly)", min=0),
-        Param("partition", str, "iid", "client partition: iid or family (non-IID by object family)",
-              choices=("iid", "family")),
-        Param("camera", str, layout.DEFAULT_CAMERA, "camera", choices=layout.CAMERAS),
-        Param("num_points", int, 0, "points sampled per frame (0: the model's)", min=0),
-        Param("top_k", int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1),
-        Param("batch_size", int, 2, "local batch size (scenes)", min=1),
-        Param("augment", bool, True, "x-flip and rotation augmentation of training frames"),
-        Param("contacts", str, "sdf", "force-closure contacts: sdf (graspnetAPI's, comparable to published AP) or "
-              "mesh (exact raycast)", choices=("sdf", "mesh")),
-        Param("eval_frames", int, 0, "evaluate only the first N frames of each split (0: all)", min=0),
-    ),
     # the default synthetic benchmark has 20 train scenes: 4 clients x 5 scenes, the paper's scenes per client
     run_defaults={"clients": 4, "rounds": 12},
 )

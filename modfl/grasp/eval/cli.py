@@ -72,7 +72,7 @@ def check_writable(path: Path) -> Path:
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent  # the folders in between are created on writing
     if not parent.is_dir():
-        raise UserError(f"--json-out {path}: {parent} is not a directory")
+        raise UserError(f"--json-out {path}: {parent} is a file, so it is not a directory; choose a path in a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UserError(f"--json-out {path}: {parent} is not writable; choose another place for the report")
     return path
