@@ -3,8 +3,8 @@
 A file appears under its final name only complete: it is written under a temporary name in the same directory
 (`.<name>.<random>.tmp`, a name every reader skips), fsynced, renamed into place and the directory fsynced, so a kill or
 a power cut at any moment leaves the old file, the new file or a stray temporary file — never half of one under the
-final name. modfl.core.rundir has the same write for run directories; this one also sets the file mode (private keys
-are 0600 from the first byte) and may refuse to replace an existing file.
+final name. It is `modfl.core.atomic`'s write (and shares its directory sync) plus what a drop needs: an explicit
+file mode (private keys are 0600 from the first byte), refusing to replace an existing file, and the test kill points.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import os
 import secrets
 from pathlib import Path
 
+from modfl.core.atomic import fsync_dir  # noqa: F401 - one directory sync for every writer (re-exported)
 from modfl.transports.filedrop.faults import kill_point
 
 TEMP_PREFIX = "."
@@ -28,21 +29,6 @@ def is_temp_name(name: str) -> bool:
 def temp_path_for(path: Path) -> Path:
     path = Path(path)
     return path.with_name(f"{TEMP_PREFIX}{path.name}.{secrets.token_hex(6)}{TEMP_SUFFIX}")
-
-
-def fsync_dir(directory: Path) -> None:
-    # Makes the rename itself durable; some file systems (FAT on USB sticks, some network mounts) cannot open or fsync a
-    # directory, and there the rename is as durable as the file system allows.
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def atomic_write(path: Path, data: bytes | bytearray | memoryview, *, mode: int = 0o644,
