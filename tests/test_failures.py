@@ -361,6 +361,15 @@ def test_auto_threads_use_the_free_cores():
     assert choose_threads(3) == 3
 
 
+def test_auto_threads_honour_an_explicit_omp_num_threads(monkeypatch):
+    # a launcher's choice (Ray's per-worker reservation, a user's export) keeps comparable runs on one thread count
+    from modfl.core.threads import choose_threads
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert choose_threads(0) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert choose_threads(0) == 3 and choose_threads(2) == 2
+
+
 def test_threads_option_and_config_key_reach_torch_and_client_processes(capsys, tmp_path, monkeypatch):
     import torch
     from modfl.core import threads

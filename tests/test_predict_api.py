@@ -66,7 +66,17 @@ def test_depth_path_equals_the_reader(root, predictor, model):
     assert pred.counts["observed"] == int(ws.sum()) and pred.counts["raw"] == 64
 
 
-def test_batch_equals_single_and_input_forms_agree(root, predictor):
+@pytest.fixture
+def one_thread():
+    # a batch of two clouds and two single clouds reduce in another order when torch uses several threads (equal to
+    # float32 rounding then); at one thread the comparison is bitwise
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_batch_equals_single_and_input_forms_agree(root, predictor, one_thread):
     (d0, K, f, m0), (d1, _, _, m1) = frame(root, 100, 0), frame(root, 160, 1)
     single = [predictor.predict(Observation.from_depth(d, K, m, f), seed=7).grasps for d, m in ((d0, m0), (d1, m1))]
     batch = predict(predictor, depth=[d0, d1], intrinsics=K, mask=[m0, m1], depth_scale=f, seed=7)

@@ -74,8 +74,15 @@ def free_cores(cpus: int | None = None, running: float | None = None, load: floa
 
 
 def choose_threads(requested: int) -> int:
-    """The thread count for a run: `requested` if > 0, else the free cores."""
-    return requested if requested > 0 else free_cores()
+    """The thread count for a run: `requested` if > 0; else an explicit OMP_NUM_THREADS (the user's or a launcher's
+    choice, e.g. Ray gives each Flower worker its CPU reservation); else the free cores. Honouring OMP_NUM_THREADS
+    keeps runs that must be bitwise comparable (memory vs Flower, a rerun) on the same thread count."""
+    if requested > 0:
+        return requested
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return free_cores()
 
 
 def apply_threads(n: int) -> int:
