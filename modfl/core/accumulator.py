@@ -1,4 +1,4 @@
-"""Streaming aggregation of client updates with module-wise cosine similarity (DESIGN §4).
+"""Streaming aggregation of client updates with module-wise cosine similarity (docs/architecture.md, "The math").
 
 For each module m the accumulator keeps two model-sized running sums, whatever the number of clients:
 
