@@ -1,6 +1,7 @@
 """A training phase on a loaded machine: today's default (torch's default thread count, OpenMP's default wait policy)
-against modfl's new default (OMP_WAIT_POLICY=PASSIVE, threads = the free cores), quiet and beside 1 and 2 busy
-processes that this script spawns itself.
+against modfl's default (threads = the free cores, OpenMP's default wait policy), quiet and beside 1 and 2 busy
+processes that this script spawns itself; `--passive-default` adds OMP_WAIT_POLICY=PASSIVE at torch's default thread
+count (the policy modfl set before 2026-12-16 and dropped: 4x slower at 2 threads on a quiet machine).
 
     .venv/bin/python bench/bench_loaded.py [--steps 2] [--reps 3] [--loads 0,1,2] [--passive-default]
 
@@ -84,14 +85,14 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--loads", default="0,1,2")
     ap.add_argument("--passive-default", action="store_true",
-                    help="also time OMP_WAIT_POLICY=PASSIVE with torch's default thread count")
+                    help="also time OMP_WAIT_POLICY=PASSIVE with torch's default thread count (dropped default)")
     args = ap.parse_args()
     print(f"load average before: {loadavg()}; cpus usable: {len(os.sched_getaffinity(0))}", flush=True)
     old = start_worker(None, args.steps)        # today: torch's default threads, OpenMP's default wait policy
-    new = start_worker("PASSIVE", args.steps)   # modfl's default: passive wait, threads from the free cores
+    new = start_worker(None, args.steps)        # modfl's default: threads from the free cores
     workers = {"old": (old, "default"), "new": (new, "auto")}
     if args.passive_default:
-        # the wait policy alone at today's thread count: what PASSIVE costs where auto picks every core (quiet box)
+        # the wait policy alone at torch's thread count: what PASSIVE costs where auto picks every core (quiet box)
         workers["passive"] = (start_worker("PASSIVE", args.steps), "default")
     for w, mode in workers.values():
         ask(w, mode)                            # warm-up (allocator, kernels)

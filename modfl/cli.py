@@ -272,10 +272,10 @@ def _interrupted() -> int:
 
 
 def main() -> None:
-    # before torch (and its OpenMP runtime) loads: idle OpenMP workers sleep instead of spinning, which is what keeps
-    # a training step near its quiet time when another process shares the cores (docs/BENCHMARKS.md, loaded machine)
-    from modfl.core.threads import set_passive_wait_policy, threads_from_env
-    set_passive_wait_policy()
+    # no OpenMP wait policy is forced: PASSIVE made a 2-thread step 4x slower on a quiet machine, and beside a busy
+    # process it is the thread count (auto: the free cores) that keeps a step near its quiet time, not the policy
+    # (docs/BENCHMARKS.md, loaded machine)
+    from modfl.core.threads import threads_from_env
     _mount_commands()
     threads_from_env()      # a client process started by a run uses the run's thread count
     try:

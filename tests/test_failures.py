@@ -386,11 +386,16 @@ def test_threads_option_and_config_key_reach_torch_and_client_processes(capsys, 
         torch.set_num_threads(before)
 
 
-def test_cli_entry_sets_a_passive_openmp_wait_policy():
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+def test_cli_entry_leaves_the_openmp_wait_policy_alone():
+    # PASSIVE made a 2-thread step 4x slower on a quiet machine (docs/BENCHMARKS.md, loaded machine): the CLI must not
+    # set it, and a user's own choice passes through untouched
     code = ("import os, sys; sys.argv = ['modfl', 'plugins', '--json']; from modfl.cli import main\n"
             "try:\n main()\nexcept SystemExit: pass\n"
             "print(os.environ.get('OMP_WAIT_POLICY'), file=sys.stderr)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
-    assert r.stderr.strip().splitlines()[-1] == "PASSIVE", r.stderr
-    assert 'OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"' in (Path(__file__).parents[1] / "bin" / "modfl").read_text()
+    for given, expected in ((None, "None"), ("ACTIVE", "ACTIVE")):
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if given:
+            env["OMP_WAIT_POLICY"] = given
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+        assert r.stderr.strip().splitlines()[-1] == expected, r.stderr
+    assert "OMP_WAIT_POLICY" not in (Path(__file__).parents[1] / "bin" / "modfl").read_text()

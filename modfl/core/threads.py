@@ -1,11 +1,10 @@
 """How many CPU threads a run uses, chosen so that a shared machine degrades gracefully.
 
-Measured on the 2-core box (docs/BENCHMARKS.md, "Loaded machine"): torch's default OpenMP pool spins its workers
-while it waits (OMP_WAIT_POLICY=ACTIVE behaviour), so beside one busy process an EconomicGrasp step with 2 threads
-took 11x its quiet time; with 1 thread, or with a passive wait policy, it stays near its quiet time. So:
+Measured on the 2-core box (docs/BENCHMARKS.md, "Loaded machine"): beside one busy process an EconomicGrasp step
+with 2 threads took 3-11x its quiet time, with 1 thread about its quiet time. The OpenMP wait policy does not fix that
+(GOMP_SPINCOUNT from 1e4 to the default: the same 3-4x), and OMP_WAIT_POLICY=PASSIVE costs 4x on a quiet machine at 2
+threads (every parallel region wakes sleeping workers), so modfl leaves the policy alone and picks the thread count:
 
-- `OMP_WAIT_POLICY=PASSIVE` is set before torch loads its OpenMP runtime (the CLI entry and `bin/modfl`; client
-  processes inherit the environment). It has to be set before the runtime starts: OpenMP reads it once.
 - `threads = 0` (the default, "auto") uses the cores that are actually free: the CPUs this process may run on
   (`os.sched_getaffinity`) minus the other processes running right now (`/proc/stat` procs_running, the median of
   a few samples over ~0.1 s; `/proc/loadavg` only where /proc/stat cannot be read), never fewer than 1. The instant
@@ -21,13 +20,6 @@ import os
 import time
 
 ENV_THREADS = "MODFL_THREADS"
-
-
-def set_passive_wait_policy() -> bool:
-    """Ask OpenMP not to spin idle workers; True if it could still take effect (torch not yet imported)."""
-    import sys
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    return "torch" not in sys.modules
 
 
 def usable_cpus() -> int:
