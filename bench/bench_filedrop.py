@@ -7,8 +7,9 @@ read of the same tensors in the same run and directory.
 Baselines: `raw+fsync` = `safetensors.torch.save` to bytes, write, fsync, then `load_file` (the same durability as
 `publish`, without signing or checks); `raw` = `save_file` + `load_file` with no fsync. Prints best-of-repeats seconds
 per step and the ratios modfl / baseline (lower is better; the target is <= 1.5x against raw+fsync), and the time of
-one sha256 over the payload: the format hashes it once when packing and once when opening, which no checked format
-avoids, so `raw+fsync + 2 sha256` is the floor.
+one pass of the payload digest (BLAKE3, one thread, as `pack` and `open_message` compute it) and, for comparison, of
+sha256 (the digest of format version 1): the format hashes the payload once when packing and once when opening, which
+no checked format avoids, so `raw+fsync + 2 digests` is the floor.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import blake3
 import torch
 from safetensors.torch import load_file, save, save_file
 
@@ -92,18 +94,23 @@ def main():
 
         blob = bytes(save(tensors))
 
+        def blake3_once():
+            blake3.blake3(blob, max_threads=1).digest()
+
         def sha256_once():
             hashlib.sha256(blob).digest()
 
         modfl_full(), raw_fsync(), raw_plain()           # warm the page cache and allocator
         t_modfl, t_rawf, t_raw = interleaved_best([modfl_full, raw_fsync, raw_plain], a.repeats)
-        t_pack, t_pub, t_open, t_sha = interleaved_best([step_pack, step_publish, step_open, sha256_once], a.repeats)
+        t_pack, t_pub, t_open, t_b3, t_sha = interleaved_best(
+            [step_pack, step_publish, step_open, blake3_once, sha256_once], a.repeats)
         size = p_drop.stat().st_size
     print(f"update: {len(tensors)} tensors, {numel:,} values, {nbytes / 1e6:.2f} MB payload, {size / 1e6:.2f} MB file")
     print(f"modfl pack+sign+publish+open+verify+load  {t_modfl * 1e3:8.1f} ms")
     print(f"  pack+sign {t_pack * 1e3:.1f} ms   publish (write+fsync+rename) {t_pub * 1e3:.1f} ms   "
           f"open+verify+load {t_open * 1e3:.1f} ms")
-    print(f"  of which sha256 of the payload, once per side: 2 x {t_sha * 1e3:.1f} ms (the floor is raw+fsync + 2 sha256: "
+    print(f"  of which the payload digest (blake3, 1 thread), once per side: 2 x {t_b3 * 1e3:.1f} ms (the floor is "
+          f"raw+fsync + 2 digests: {(t_rawf + 2 * t_b3) / t_rawf:.2f}x; with sha256, 2 x {t_sha * 1e3:.1f} ms: "
           f"{(t_rawf + 2 * t_sha) / t_rawf:.2f}x)")
     print(f"raw safetensors save+write+fsync+load     {t_rawf * 1e3:8.1f} ms   ratio modfl/raw+fsync {t_modfl / t_rawf:.2f}x")
     print(f"raw safetensors save_file+load_file       {t_raw * 1e3:8.1f} ms   ratio modfl/raw       {t_modfl / t_raw:.2f}x")

@@ -94,6 +94,7 @@ def test_round_trip_is_exact_deterministic_and_standard_safetensors(tmp_path, c1
         assert msg.tensors[n].dtype == t[n].dtype and torch.equal(msg.tensors[n], t[n]), n
     assert msg.payload == tensors_digest(t)
     assert msg.digest == digest(data) and len(msg.digest) == 64
+    assert msg.payload.startswith("blake3:") and len(msg.payload) == len("blake3:") + 64
     assert msg.nbytes == len(data) == p.stat().st_size
     # any safetensors tool reads it (it is a plain safetensors file)
     plain = load_file(p)
@@ -113,18 +114,54 @@ def test_payload_digest_depends_on_content_not_layout():
 
 
 def test_payload_digest_matches_the_documented_encoding():
-    """docs/filedrop.md: sha256(domain || per tensor in name order: len(d) || d || len(data) || data), d = JSON
-    [name, dtype, shape]; recomputed here independently with json and hashlib."""
-    import hashlib
+    """docs/filedrop.md: "blake3:" + BLAKE3(domain || per tensor in name order: len(d) || d || len(data) || data),
+    d = JSON [name, dtype, shape]; recomputed here independently with json and the blake3 package."""
+    import blake3
     names = {torch.float32: "F32", torch.float64: "F64", torch.bfloat16: "BF16", torch.float16: "F16",
              torch.int64: "I64", torch.bool: "BOOL", torch.uint8: "U8"}
     t = dict(_tensors(), **{"caf\u00e9 \"odd\" name": torch.ones(2)})
-    h = hashlib.sha256(b"modfl-drop-payload-v1\n")
+    h = blake3.blake3(b"modfl-drop-payload-v1\n")
     for n in sorted(t):
         d = json.dumps([n, names[t[n].dtype], list(t[n].shape)], separators=(",", ":"), ensure_ascii=True).encode()
         data = t[n].contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
         h.update(len(d).to_bytes(8, "little") + d + len(data).to_bytes(8, "little") + data)
-    assert tensors_digest(t) == h.hexdigest()
+    assert tensors_digest(t) == "blake3:" + h.hexdigest()
+
+
+def _resigned(data: bytes, key, **meta) -> bytes:
+    """`data` with metadata fields replaced and signed again with `key`, in canonical form: what another modfl version
+    (or a sender choosing another digest) would write."""
+    from modfl.transports.filedrop import message as m
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    md = dict(header.pop("__metadata__"), **meta)
+    md["signature"] = m._keys.sign(key, m._signed_bytes(md))
+    entries = {k: (v["dtype"], tuple(v["shape"])) for k, v in header.items()}
+    raw, _, _ = m._header_bytes(entries, md)
+    return len(raw).to_bytes(8, "little") + raw + data[8 + n:]
+
+
+def test_an_old_or_unknown_payload_digest_is_rejected_with_its_reason_and_quarantined(tmp_path, c1_key):
+    import hashlib
+    t = _tensors()
+    data = pack("update", t, _fields(), c1_key)
+    lay = DropLayout(tmp_path / "drop")
+    lay.create(["c1"])
+    # a version-1 file: signed correctly, sha256 payload digest (the format before the BLAKE3 switch)
+    h = hashlib.sha256(b"modfl-drop-payload-v1\n")
+    v1 = _resigned(data, c1_key, modfl_drop="1", payload=h.hexdigest())
+    # a current-version file whose payload names another algorithm (its signature is valid: the sender signed it)
+    other = _resigned(data, c1_key, payload="sha512:" + "0" * 128)
+    for blob, want in ((v1, "drop format version '1' (SHA-256 payload digests"),
+                       (other, "payload digest algorithm 'sha512' is not supported (this modfl verifies blake3)")):
+        p = lay.update_path("c1", 3, 1)
+        p.write_bytes(blob)
+        with pytest.raises(Rejected) as e:
+            open_message(p, c1_key.public_key(), _expect())
+        assert want in e.value.reason, e.value.reason
+        assert quarantine(lay, p, e.value.reason) is not None and not p.exists()
+    reasons = [e.reason for e in list_quarantine(lay)]
+    assert len(reasons) == 2 and "version '2'" in reasons[0] and "blake3" in reasons[1]
 
 
 def test_every_single_byte_flip_is_rejected_or_incomplete(tmp_path, c1_key):

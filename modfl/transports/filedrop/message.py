@@ -2,11 +2,11 @@
 
 A message is a standard safetensors file (readable by any safetensors tool) whose header metadata carries
 
-    modfl_drop  format version ("1")          kind       work | broadcast | update | ...
+    modfl_drop  format version ("2")          kind       work | broadcast | update | ...
     federation  federation id                 round      decimal          phase  decimal phase index
     phase_name  the strategy's phase name     sender     "server" or a client id
     base        the digest this message binds to (the model or work message it answers)
-    payload     sha256 over the tensors' canonical encoding (see `tensors_digest`)
+    payload     "blake3:" + BLAKE3 over the tensors' canonical encoding (see `tensors_digest`)
     body        canonical JSON object with the kind's own fields
     signature   Ed25519, hex, over the canonical JSON of all other fields
 
@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+import blake3
 import torch
 from json.encoder import encode_basestring_ascii as _enc_str
 
@@ -37,7 +38,11 @@ from modfl.transports.filedrop import keys as _keys
 from modfl.transports.filedrop.atomic import atomic_write, is_temp_name
 from modfl.transports.filedrop.names import check_federation_id, check_sender
 
-FORMAT_VERSION = "1"
+# Version 2: the payload digest is BLAKE3 (version 1 used SHA-256). A file of another version is refused with a reason
+# that names both, before any other check can give a vaguer one (docs/filedrop.md, "Messages").
+FORMAT_VERSION = "2"
+_FORMAT_NOTES = {"1": "SHA-256 payload digests, modfl before the BLAKE3 switch", "2": "BLAKE3 payload digests"}
+PAYLOAD_ALGORITHM = "blake3"
 _SIGN_DOMAIN = b"modfl-drop-message-v1\n"      # domain separation: a drop signature means nothing anywhere else
 _PAYLOAD_DOMAIN = b"modfl-drop-payload-v1\n"
 _DIGEST_DOMAIN = b"modfl-drop-digest-v1\n"
@@ -130,7 +135,10 @@ def _raw(t: torch.Tensor) -> memoryview:
 
 def _digest_entries(entries) -> str:
     """entries: iterable of (name, dtype_name, shape, bytes-like) in any order."""
-    h = hashlib.sha256(_PAYLOAD_DOMAIN)
+    # BLAKE3, one thread: ~3x faster than SHA-256 over a 12.8 MB update here (docs/BENCHMARKS.md, "File drop"), with
+    # the same 256-bit strength; max_threads=1 so hashing never takes cores beyond the run's thread budget
+    # (docs/architecture.md, "Threads") and costs the same whatever the machine has free.
+    h = blake3.blake3(_PAYLOAD_DOMAIN, max_threads=1)
     for name, dt, shape, data in sorted(entries, key=lambda e: e[0]):
         # == _cjson([name, dt, list(shape)]), spelled out: json.dumps per tensor costs more than hashing small ones
         desc = f'[{_enc_str(name)},"{dt}",[{",".join(map(str, shape))}]]'.encode("ascii")
@@ -138,7 +146,7 @@ def _digest_entries(entries) -> str:
         h.update(desc)
         h.update(len(data).to_bytes(8, "little"))
         h.update(data)
-    return h.hexdigest()
+    return f"{PAYLOAD_ALGORITHM}:{h.hexdigest()}"
 
 
 def _dtype_name(t: torch.Tensor, name: str) -> str:
@@ -150,7 +158,7 @@ def _dtype_name(t: torch.Tensor, name: str) -> str:
 
 
 def tensors_digest(tensors: Mapping[str, torch.Tensor]) -> str:
-    """sha256 over the canonical encoding of a state dict: for each tensor in name order, its name, dtype and shape
+    """"blake3:" + BLAKE3 over the canonical encoding of a state dict: for each tensor in name order, its name, dtype and shape
     (length-prefixed JSON) and its raw little-endian bytes (length-prefixed). Independent of file layout, so the server's
     model digest, a message's `payload` and a client's view of the same tensors agree."""
     _check_little_endian()
@@ -274,11 +282,19 @@ def _parse_header(raw: bytes, limits: Limits) -> tuple[dict[str, str], dict[str,
     meta = header.pop("__metadata__", None)
     if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
         raise Rejected("header has no string metadata: not a modfl drop message")
+    # the version first: a file of another version may differ in its fields too, and the version is the clear reason
+    version = meta.get("modfl_drop")
+    if version is not None and version != FORMAT_VERSION:
+        note = _FORMAT_NOTES.get(version, "unknown to this modfl")
+        raise Rejected(f"drop format version {version[:16]!r} ({note}); this modfl reads version {FORMAT_VERSION!r} "
+                       f"({_FORMAT_NOTES[FORMAT_VERSION]}): the sender must run the same modfl")
     if set(meta) != METADATA_FIELDS:
         missing, extra = sorted(METADATA_FIELDS - set(meta)), sorted(set(meta) - METADATA_FIELDS)
         raise Rejected(f"metadata fields wrong (missing {missing}, unexpected {extra}): not a modfl drop message")
-    if meta["modfl_drop"] != FORMAT_VERSION:
-        raise Rejected(f"drop format version {meta['modfl_drop'][:16]!r}, this modfl reads {FORMAT_VERSION!r}")
+    alg = meta["payload"].partition(":")[0] if ":" in meta["payload"] else ""
+    if alg != PAYLOAD_ALGORITHM:
+        raise Rejected(f"payload digest algorithm {alg[:16]!r} is not supported (this modfl verifies "
+                       f"{PAYLOAD_ALGORITHM})")
     if len(header) > limits.max_tensors:
         raise Rejected(f"{len(header)} tensors, more than the limit of {limits.max_tensors}")
     entries, offsets = {}, {}
@@ -317,7 +333,7 @@ def _looks_pickled(head: bytes) -> bool:
     return head[:4] == b"PK\x03\x04" or head[:1] == b"\x80"
 
 
-def _read_exact(fd: int, n: int, buf: bytearray | None = None) -> bytearray:
+def _read_exact(fd: int, n: int, buf: bytearray | memoryview | None = None) -> bytearray | memoryview:
     buf = bytearray(n) if buf is None else buf
     view, got = memoryview(buf), 0
     while got < n:
@@ -474,11 +490,14 @@ def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping
                         raise Rejected(f"tensor {n!r} is {entries[n][0]}{list(entries[n][1])}, "
                                        f"expected {dt}{list(shape)}")
             data_len = size - start
-            buf = bytearray(data_len)
-            _read_exact(fd, data_len, buf)
+            # torch.empty, not bytearray: no zero-fill, and memory the allocator hands back between messages is reused
+            # instead of freshly mapped and faulted in page by page (a server reads one such buffer per update)
+            buf = torch.empty(data_len, dtype=torch.uint8)
+            view = memoryview(buf.numpy()) if data_len else memoryview(b"")
+            if data_len:
+                _read_exact(fd, data_len, view)
             if os.read(fd, 1):
                 raise Rejected("file grew while being read (appended data)")
-            view = memoryview(buf)
             got = _digest_entries((n, dt, shape, view[offsets[n][0]:offsets[n][1]])
                                   for n, (dt, shape) in entries.items())
             if got != meta["payload"]:
@@ -488,11 +507,11 @@ def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping
                 dt, shape = entries[n]
                 b, e = offsets[n]
                 count = (e - b) // _ITEMSIZE[dt]
-                t = (torch.frombuffer(buf, dtype=DTYPES[dt], count=count, offset=b) if count
-                     else torch.empty(0, dtype=DTYPES[dt]))
+                # views of the buffer (no copy); offsets are aligned to the element size (canonical layout)
+                t = buf[b:e].view(DTYPES[dt]) if count else torch.empty(0, dtype=DTYPES[dt])
                 tensors[n] = t.reshape(shape)
             for dt, (b, e) in _dtype_runs(entries, offsets).items():
-                run = torch.frombuffer(buf, dtype=DTYPES[dt], count=(e - b) // _ITEMSIZE[dt], offset=b)
+                run = buf[b:e].view(DTYPES[dt])
                 if not _all_finite(run):
                     bad = next(n for n in sorted(entries) if entries[n][0] == dt and not _all_finite(tensors[n]))
                     raise Rejected(f"tensor {bad!r} has non-finite values (NaN or Inf)")
