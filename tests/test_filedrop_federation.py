@@ -33,6 +33,7 @@ STRATEGIES = {
     "static": ["--strategy", "static", "--modules", "35"],          # toy: fusion and reg_head in phase 2
     "adaptive": ["--strategy", "adaptive", "--zeta", "2"],
     "fedlama": ["--strategy", "fedlama", "--warmup-rounds", "0"],
+    "iso": ["--strategy", "iso"],
 }
 
 
@@ -126,7 +127,7 @@ def temporaries(folder: Path) -> list[str]:
 
 # -- equivalence (issue 13, item 7) ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("strategy", ["fedavg", "static", "adaptive", "fedlama"])
+@pytest.mark.parametrize("strategy", ["fedavg", "static", "adaptive", "fedlama", "iso"])
 def test_train_over_filedrop_equals_memory_bitwise(strategy, tmp_path, memory_run):
     res = modfl("train", *TOY, *STRATEGIES[strategy], "--transport", "filedrop", "--poll-s", "0.05",
                 "--out", tmp_path, "--json")
@@ -147,16 +148,19 @@ def test_train_over_filedrop_equals_memory_bitwise(strategy, tmp_path, memory_ru
         for c in ("c000", "c001"):
             assert layout.update_path(c, r, p).is_file()
     assert list_quarantine(layout) == []
-
-
-def test_iso_is_refused_in_one_line(tmp_path):
-    res = modfl("train", *TOY, "--strategy", "iso", "--transport", "filedrop", "--out", tmp_path)
-    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
-    assert "iso" in res.stderr and "memory" in res.stderr
-    assert list(tmp_path.iterdir()) == [], "a refused run leaves no run directory"
-    res = modfl("drop", "init", tmp_path / "home", *TOY, "--strategy", "iso")
-    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
-    assert not (tmp_path / "home" / "drop-server.json").exists()
+    if strategy == "iso":
+        # iso is evaluated on every client's own model: the robots published them, signed, when the server asked
+        # (after the last round only: --eval-every 0), and the evaluation and final client models are the memory run's
+        assert_same_model(run / "final_clients.safetensors", ref / "final_clients.safetensors")
+        evals = lambda d: [ln for ln in map(json.loads, (d / "metrics.jsonl").read_text().splitlines())
+                           if ln["type"] == "eval"]
+        assert evals(run) == evals(ref) and any(k.endswith("_std") for k in evals(run)[-1])
+        last = phases[-1][0]
+        assert layout.evaluate_path(last).is_file()
+        assert [r for r in range(last + 1) if layout.evaluate_path(r).exists()] == [last]
+        for c in ("c000", "c001"):
+            assert layout.model_path(c, last).is_file()
+        assert not (run / "drop-server" / "accepted").exists() or not any((run / "drop-server" / "accepted").iterdir())
 
 
 # -- modfl drop, step by step ------------------------------------------------------------------------------------------
@@ -418,3 +422,28 @@ def test_deadline_closes_with_the_quorum_replays_the_same_and_ignores_late_updat
     assert floats and all(torch.equal(state[k], final[k]) for k in floats)
     status = fed.status()
     assert status.count("closed at deadline") == 2 and "absent" in status
+
+
+def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, memory_run):
+    fed = DropFed(tmp_path, strategy="iso")
+    for r in range(2):
+        assert f"round {r} phase 0: waiting for c0, c1" in ok(fed.serve())
+        for name in fed.names:
+            ok(fed.client(name))
+    # after the last round the server asks for every client's own model (iso's evaluation) and waits for them
+    assert "round 1 evaluation: waiting for c0, c1" in ok(fed.serve())
+    assert "sent its model for evaluation (r0001)" in ok(fed.client("c0"))
+    # the model lost by the sync is sent again, byte-identical; one that is there is not rewritten
+    model0 = fed.layout.model_path("c0", 1)
+    first = model0.read_bytes()
+    model0.unlink()
+    assert "sent its model for evaluation (r0001)" in ok(fed.client("c0"))
+    assert model0.read_bytes() == first
+    assert "sent its model" not in ok(fed.client("c0"))
+    assert "round 1 evaluation: waiting for c1" in ok(fed.serve())
+    ok(fed.client("c1"))
+    assert "federation finished: 2 rounds, 0.0000 GB" in ok(fed.serve())
+    ref = memory_run("iso")
+    assert_same_run(fed.run, ref)
+    assert_same_model(fed.run / "final_clients.safetensors", ref / "final_clients.safetensors")
+    assert list_quarantine(fed.layout) == []

@@ -240,7 +240,7 @@ class Federation:
         line: dict[str, Any] = {"type": "eval", "round": r, "bytes_cum": self.ledger.total()}
         # before round 0 every client holds the initial global model, so clients' models need no separate evaluation
         if self.strategy.evaluates_clients and not initial:
-            states = self.transport.client_states()
+            states = self.transport.client_models(r)
             if states is None:
                 raise RuntimeError("this strategy evaluates clients' models, but the transport cannot provide them")
             per_client = []
@@ -411,7 +411,7 @@ class Federation:
         save_tensors(rd.final, self.global_state, meta)
         atomic_write_text(rd.ledger, self.ledger.to_csv())
         if self.strategy.evaluates_clients:
-            states = self.transport.client_states() or {}
+            states = self.transport.client_models(self.state.next_round - 1) or {}
             save_tensors(rd.final_clients,
                          {f"{cid}/{k}": v for cid, st in states.items() for k, v in st.items()}, meta)
 

@@ -67,6 +67,13 @@ class Transport(ABC):
     def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
         pass
 
+    def client_models(self, round: int) -> dict[int, dict[str, torch.Tensor]] | None:
+        """Every client's own model as it stands after `round`, for a strategy that evaluates clients' models (iso) and
+        for its final client models. Apart from `client_states`, which checkpoints call every round, this is asked for
+        only when the models are needed, so a transport that must fetch them (a file drop: the robots publish them on
+        request) moves them only then. In-process transports see them already."""
+        return self.client_states()
+
     def close(self) -> None:
         """The run is over (`session.finish_run`): deliver what is still owed to the clients, release the engine."""
 

@@ -59,9 +59,6 @@ def init(ctx: typer.Context,
     flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
              "seed": seed, "local_epochs": local_epochs, "eval_every": eval_every}
     cfg = resolve_config(flags, _parse_extra(list(ctx.args)), config)
-    if cfg["strategy"]["name"] == "iso":
-        raise ConfigError("iso evaluates every client's own model, which never leaves its robot; a file drop cannot "
-                          "run it (use modfl train --strategy iso)")
     drop_dir = Path(drop) if drop else home / "drop"
     home.mkdir(parents=True, exist_ok=True)
     st = init_server_state(home / "state", drop=drop_dir)
@@ -177,6 +174,7 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
         out.print(f"{report['client']}: trained {len(report['trained'])} phase(s), applied "
                   f"{len(report['applied'])} broadcast(s)" +
                   (f", caught up on {len(report['skipped'])} phase(s) closed without it" if report["skipped"] else "") +
+                  (f", sent its model for evaluation ({', '.join(report['models'])})" if report["models"] else "") +
                   (f"; waiting for {report['waiting']}" if report["waiting"] else ""))
 
 

@@ -11,6 +11,7 @@ handled and recorded, or redone (training is deterministic, so a redone update h
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ from modfl.transports.filedrop.names import SERVER
 from modfl.transports.filedrop.server import read_config
 
 STATE_FILE = "client_state.safetensors"
+_EVAL = 1 << 30          # sorts a round's evaluation request after all of its phases
 _PHASE_DIR = re.compile(r"^p(\d+)$")
 _ROUND_DIR = re.compile(r"^r(\d{4,})$")
 
@@ -129,14 +131,29 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
                                 "the server would refuse its updates (re-enrol with the right --samples)")
             built.append(node)
         return built[0]
-    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [], "waiting": None}
+    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [], "models": [],
+                              "waiting": None}
     me, fed = bundle.client, bundle.federation
 
-    def save() -> None:
-        save_tensors(spath, get_node().state, {"federation": fed, "client": me, "done": json.dumps(done),
-                                         "format": "modfl-drop-client-state-1"})
+    def current_state() -> dict[str, torch.Tensor]:
+        # what the state file holds unless this step changed it: answering an evaluation request needs no model build
+        return get_node().state if built or saved is None else saved
 
-    for r, p in _events(layout):
+    def save() -> None:
+        save_tensors(spath, current_state(), {"federation": fed, "client": me, "done": json.dumps(done),
+                                              "format": "modfl-drop-client-state-1"})
+
+    events = _client_events(layout)
+    for r, p in events:
+        if p == _EVAL:
+            if not _answer_evaluation(layout, bundle, r, f"r{r:04d}:evaluate" in handled, (r, p) == events[-1],
+                                      current_state, report, log):
+                break
+            if f"r{r:04d}:evaluate" not in handled:
+                done.append(f"r{r:04d}:evaluate")
+                handled.add(f"r{r:04d}:evaluate")
+                save()
+            continue
         tag = f"r{r:04d}-p{p}"
         wpath = layout.work_path(r, p)
         if f"{tag}:work" not in handled:
@@ -206,6 +223,49 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
             save()
             (state_dir / "sent" / f"{tag}.update.safetensors").unlink(missing_ok=True)
     return report
+
+
+def _client_events(layout: DropLayout) -> list[tuple[int, int]]:
+    """The published phases and, after each round's phases, its evaluation request (phase _EVAL), in order."""
+    events = _events(layout)
+    rounds = {r for r, _ in events}
+    events += [(r, _EVAL) for r in rounds if os.path.lexists(layout.evaluate_path(r))]
+    return sorted(events)
+
+
+def _answer_evaluation(layout: DropLayout, bundle: Bundle, r: int, handled: bool, last: bool, state, report,
+                       log) -> bool:
+    """Publish this client's own model for the server's evaluation of round `r` (iso evaluates every client's model).
+
+    The model is the client's state right after round r (the server publishes round r+1 only after it has every
+    model). It is packed again whenever this request is the latest event, and published if the outbox lacks exactly
+    those bytes, so a model lost by the sync is sent again; packing is deterministic and the state has not changed
+    since, so a re-send is byte-identical. False: wait (the request is still syncing)."""
+    if handled and not last:
+        return True
+    epath = layout.evaluate_path(r)
+    try:
+        req = open_message(epath, bundle.server_key, {"federation": bundle.federation, "kind": "evaluate",
+                                                      "sender": SERVER, "round": r, "phase": 0, "base": None})
+    except Incomplete:
+        report["waiting"] = f"the evaluation request of round {r} (still syncing)"
+        return False
+    except Rejected as e:
+        raise UserError(f"{epath}: refused ({e.reason}); not answering it") from None
+    if bundle.client not in req.body.get("clients", []):
+        return True
+    data = pack("model", state(), {"federation": bundle.federation, "round": r, "phase": 0, "phase_name": "evaluate",
+                                   "sender": bundle.client, "base": req.digest, "body": {}}, bundle.key)
+    path = layout.model_path(bundle.client, r)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not (path.exists() and path.read_bytes() == data):
+        publish(path, data)
+        report["models"].append(f"r{r:04d}")
+        log(f"{bundle.client}: " + ("sent its model again for" if handled else "sent its model for")
+            + f" the evaluation of round {r}")
+    if last:
+        report["waiting"] = f"the server's evaluation of round {r}"
+    return True
 
 
 def _kept_update(sent: Path, work_digest: str) -> bytes | None:

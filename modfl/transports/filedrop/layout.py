@@ -5,7 +5,9 @@
       rounds/r0003/p1/work.safetensors        server: what phase 1 of round 3 trains (+ the tensors to download)
       rounds/r0003/p1/broadcast.safetensors   server: the model tensors sent after the phase closed
       clients/<cid>/inbox/r0003-p1.work.safetensors     server -> one client (per-client work, e.g. its own model)
+      rounds/r0003/evaluate.safetensors       server: asks every client for its own model after round 3 (iso)
       clients/<cid>/outbox/r0003-p1.update.safetensors  client -> server: the client's update for that phase
+      clients/<cid>/outbox/r0003.model.safetensors      client -> server: its own model, answering evaluate
       quarantine/<name>  +  <name>.reason.json          invalid files moved aside, with why
 
 Every path is built from validated parts (ids from `names.py`, non-negative ints), so no name from a file or a user
@@ -80,6 +82,10 @@ class DropLayout:
     def broadcast_path(self, rnd: int, phase: int) -> Path:
         return self.phase_dir(rnd, phase) / f"broadcast{SUFFIX}"
 
+    def evaluate_path(self, rnd: int) -> Path:
+        """The server's request for every client's own model after round `rnd` (strategies that evaluate clients)."""
+        return self.rounds_dir / round_dir_name(rnd) / f"evaluate{SUFFIX}"
+
     # -- per-client files ------------------------------------------------------------------------------------------------
     def client_dir(self, client: str) -> Path:
         return self.clients_dir / check_client_id(client)
@@ -95,6 +101,10 @@ class DropLayout:
 
     def update_path(self, client: str, rnd: int, phase: int) -> Path:
         return self.outbox(client) / f"{phase_tag(rnd, phase)}.update{SUFFIX}"
+
+    def model_path(self, client: str, rnd: int) -> Path:
+        """The client's own model after round `rnd`, answering `evaluate_path(rnd)`."""
+        return self.outbox(client) / f"{round_dir_name(rnd)}.model{SUFFIX}"
 
     # -- set-up and listings ---------------------------------------------------------------------------------------------
     def create(self, clients: tuple[str, ...] | list[str] = ()) -> None:

@@ -30,9 +30,6 @@ def _local_filedrop(runners, context=None, drop: str = "", deadline_s: float = 0
                     poll_s: float = 0.2):
     if context is None or context.run_dir is None:
         raise ConfigError("the filedrop transport needs a run directory (it keeps the drop and the clients there)")
-    if context.config["strategy"]["name"] == "iso":
-        raise ConfigError("iso evaluates every client's own model, which never leaves its robot over a file drop; "
-                          "run iso with --transport memory")
     rd = Path(context.run_dir)
     layout = DropLayout(Path(drop) if drop else rd / "drop")
     state_dir = rd / "drop-server"
@@ -50,7 +47,7 @@ def _local_filedrop(runners, context=None, drop: str = "", deadline_s: float = 0
     publish_config(layout, st, context.config, names)
     device = context.config["run"]["device"]
 
-    def spawn(who, r, p):
+    def spawn(who, r, p):            # p: a phase index, or "evaluation"
         for name in who:
             i = names.index(name)
             home = rd / "drop-clients" / name

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Callable, Iterator, Mapping, Sequence
@@ -23,7 +24,7 @@ import torch
 
 from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
-from modfl.transports.filedrop.atomic import atomic_write
+from modfl.transports.filedrop.atomic import atomic_write, fsync_dir
 from modfl.transports.filedrop.enrolment import ServerState
 from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
@@ -39,8 +40,9 @@ HEADER_SLACK = 1 << 20
 class DropPending(Exception):
     """`--once`: the phase is waiting for updates; the step is over (run the server again later)."""
 
-    def __init__(self, round: int, phase: int, waiting: Sequence[str]):
-        super().__init__(f"round {round} phase {phase}: waiting for {', '.join(waiting)}")
+    def __init__(self, round: int, phase: int | None, waiting: Sequence[str]):
+        what = f"round {round} phase {phase}" if phase is not None else f"round {round} evaluation"
+        super().__init__(f"{what}: waiting for {', '.join(waiting)}")
         self.round, self.phase, self.waiting = round, phase, list(waiting)
 
 
@@ -91,6 +93,7 @@ class FileDropTransport(Transport):
         self.spawn, self.log = spawn, log or (lambda msg: None)
         self._phase: tuple[int, int, str, str, tuple[int, ...]] | None = None
         self._absent: tuple[int, ...] = ()
+        self._models: tuple[int, dict[int, dict[str, torch.Tensor]]] | None = None
         update_bytes = sum(t.numel() * t.element_size() for t in template.values())
         self.limits = Limits(max_file_bytes=update_bytes + HEADER_SLACK)
         layout.create(self.names)
@@ -111,9 +114,81 @@ class FileDropTransport(Transport):
     def _closure_path(self, r: int, p: int) -> Path:
         return self.st.state_dir / "closures" / f"r{r:04d}-p{p}.json"
 
+    # -- accepted files, kept until their round is checkpointed -------------------------------------------------------------
+    @property
+    def _accepted_dir(self) -> Path:
+        return self.st.state_dir / "accepted"
+
+    def _prune_accepted(self, before_round: int | None) -> None:
+        """Forget the kept files of rounds before `before_round` (all with None): the loop checkpoints a round before
+        it starts the next one, so a restart never replays them again."""
+        if not self._accepted_dir.is_dir():
+            return
+        for d in self._accepted_dir.iterdir():
+            if d.name.startswith("r") and d.name[1:].isdigit() and (before_round is None or int(d.name[1:]) < before_round):
+                shutil.rmtree(d, ignore_errors=True)
+
+    def _take(self, name: str, r: int, path: Path, expect: Mapping, spec, check=None):
+        """Client `name`'s verified message at `path` (an outbox file of round `r`), or None while it is missing or
+        incomplete; a Rejected one is quarantined.
+
+        What the server accepted is kept in its state directory (a hard link to the drop's file, a copy across file
+        systems) until the round is checkpointed, and a restart reads the kept file first: a replay then aggregates
+        exactly what the killed server did, even if the drop has lost the file since (the robot deleted its own copy
+        once the broadcast arrived, a sync tool removed it). The kept file is the one verified, so what is kept is
+        what was accepted, whatever replaced the drop's file meanwhile."""
+        key = self.st.client_key(name)
+        kept = self._accepted_dir / f"r{r:04d}" / name / path.name
+        if kept.exists():
+            try:
+                msg = open_message(kept, key, expect, self.limits, spec=spec)
+                if check is not None:
+                    check(msg)
+                return msg
+            except (Incomplete, Rejected):
+                kept.unlink(missing_ok=True)       # not ours (the state directory was tampered with): read the drop
+        if not os.path.lexists(path):
+            return None
+        src = path
+        try:
+            kept.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(path, kept, follow_symlinks=False)
+            except OSError:
+                shutil.copyfile(path, kept, follow_symlinks=False)
+            src = kept
+        except FileNotFoundError:
+            return None                            # gone between the look and the link
+        except OSError:
+            kept.unlink(missing_ok=True)           # e.g. a full disk: verify the drop's file, keep nothing
+        try:
+            msg = open_message(src, key, expect, self.limits, spec=spec)
+            if check is not None:
+                check(msg)
+        except Incomplete:
+            kept.unlink(missing_ok=True)
+            return None
+        except Rejected as e:
+            kept.unlink(missing_ok=True)
+            reason = e.reason
+            self.log(f"quarantined {path.name} of {name}: {reason}")
+            quarantine(self.layout, path, reason)
+            return None
+        if src == kept:
+            # durable before the aggregation uses it: a power cut must not lose what a replay will look for
+            fd = os.open(kept, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            fsync_dir(kept.parent)
+        return msg
+
     # -- Transport -----------------------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
         r, p = work.round, work.phase_index
+        if p == 0:
+            self._prune_accepted(r)
         body = {"clients": [self.names[c] for c in work.clients], "train_modules": list(work.train_modules),
                 "train_keys": None if work.train_keys is None else list(work.train_keys),
                 "upload_keys": list(work.upload_keys), "local_epochs": work.local_epochs,
@@ -173,20 +248,12 @@ class FileDropTransport(Transport):
 
     def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
         name = self.names[c]
-        path = self.layout.update_path(name, r, p)
-        if not os.path.lexists(path):
+        msg = self._take(name, r, self.layout.update_path(name, r, p),
+                         {"federation": self.st.federation, "kind": "update", "sender": name, "round": r, "phase": p,
+                          "base": wd}, spec, check=lambda m: self.st.check_samples(name, m.body.get("samples")))
+        if msg is None:
             return None
-        try:
-            msg = open_message(path, self.st.client_key(name),
-                               {"federation": self.st.federation, "kind": "update", "sender": name, "round": r,
-                                "phase": p, "base": wd}, self.limits, spec=spec)
-            samples = self.st.check_samples(name, msg.body.get("samples"))
-        except Incomplete:
-            return None
-        except Rejected as e:
-            self.log(f"quarantined {path.name} of {name}: {e.reason}")
-            quarantine(self.layout, path, e.reason)
-            return None
+        samples = msg.body["samples"]
         metrics = msg.body.get("metrics") if isinstance(msg.body.get("metrics"), dict) else {}
         metrics = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         seconds = msg.body.get("seconds")
@@ -195,7 +262,7 @@ class FileDropTransport(Transport):
         # they stay valid whatever happens to the file later; no copy needed (12.8 MB per paper-size update)
         return Reply(c, samples, dict(msg.tensors), seconds, metrics)
 
-    def _sweep(self, r: int, p: int) -> None:
+    def _sweep(self, r: int, p: int | None) -> None:
         """Quarantine what has no business in the drop: files in unenrolled clients' folders, and files in enrolled
         outboxes that are not an update for a phase up to the current one (late updates of closed phases stay where
         they are: they are never read again, and `modfl drop status` lists them as late)."""
@@ -205,9 +272,9 @@ class FileDropTransport(Transport):
                     quarantine(self.layout, f, f"client {name!r} is not enrolled in federation {self.st.federation}")
                 continue
             for f in scan(self.layout.outbox(name)):
-                if not _is_update_name(f.name, r, p):
+                if not _is_outbox_name(f.name, r):
                     quarantine(self.layout, f, "not an update file for a phase of this federation (expected "
-                                               "rNNNN-pK.update.safetensors)")
+                                               "rNNNN-pK.update.safetensors or rNNNN.model.safetensors)")
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         assert self._phase is not None
@@ -222,10 +289,56 @@ class FileDropTransport(Transport):
     def absent(self) -> tuple[int, ...]:
         return self._absent
 
+    def client_models(self, round: int) -> dict[int, dict[str, torch.Tensor]]:
+        """Every client's own model after `round`, for a strategy that evaluates clients' models (iso).
 
-def _is_update_name(fname: str, r: int, p: int) -> bool:
+        The server publishes a signed request (`rounds/rNNNN/evaluate.safetensors`, every client named) and each robot
+        answers with its whole local state, signed and bound to the request's digest
+        (`clients/<cid>/outbox/rNNNN.model.safetensors`). It waits for all of them (no deadline: an evaluation of some
+        of the clients' models would be another statistic than the memory run's). These bytes are evaluation, not
+        training traffic: the memory run moves no bytes for it and the ledger does not count them either, so the
+        ledger stays the memory run's. Asked once per evaluated round (the answer is kept for the final models)."""
+        if self._models is not None and self._models[0] == round:
+            return self._models[1]
+        r = round
+        data = pack("evaluate", {}, self._fields(r, 0, "evaluate", "", {"clients": list(self.names)}), self.st.key)
+        path = self.layout.evaluate_path(r)
+        self._publish_once(path, data)
+        ed = digest(data)
+        spec = spec_of(self.template)
+        pending = set(range(len(self.names)))
+        got: dict[int, dict[str, torch.Tensor]] = {}
+        if self.spawn is not None:
+            self.spawn([self.names[c] for c in sorted(pending)], r, "evaluation")
+        announced: set[int] = set()
+        while True:
+            for c in sorted(pending):
+                name = self.names[c]
+                msg = self._take(name, r, self.layout.model_path(name, r),
+                                 {"federation": self.st.federation, "kind": "model", "sender": name, "round": r,
+                                  "phase": 0, "base": ed}, spec)
+                if msg is not None:
+                    pending.discard(c)
+                    got[c] = dict(msg.tensors)
+            self._sweep(r, None)
+            if not pending:
+                self._models = (r, got)
+                return got
+            if self.once:
+                raise DropPending(r, None, [self.names[c] for c in sorted(pending)])
+            if announced != pending:
+                self.log(f"round {r} evaluation: waiting for the models of "
+                         f"{', '.join(self.names[c] for c in sorted(pending))}")
+                announced = set(pending)
+            time.sleep(self.poll_s)
+
+    def close(self) -> None:
+        # the run is over and its last round checkpointed: nothing will be replayed
+        self._prune_accepted(None)
+
+
+def _is_outbox_name(fname: str, r: int) -> bool:
+    """An update or model file name for a round up to the next one (a fast robot may already have answered r+1)."""
     import re
-    m = re.fullmatch(r"r(\d{4,})-p(\d+)\.update\.safetensors", fname)
-    if not m:
-        return False
-    return (int(m.group(1)), int(m.group(2))) <= (r, p) or int(m.group(1)) <= r + 1
+    m = re.fullmatch(r"r(\d{4,})(?:-p\d+\.update|\.model)\.safetensors", fname)
+    return bool(m) and int(m.group(1)) <= r + 1
