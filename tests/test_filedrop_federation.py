@@ -248,6 +248,40 @@ def test_server_and_clients_killed_at_every_step_lose_nothing(tmp_path, memory_r
     assert list_quarantine(fed.layout) == [], "crashes leave only temporaries, never a file to quarantine"
 
 
+@pytest.mark.slow
+def test_accepted_updates_survive_a_kill_before_the_checkpoint_even_when_the_drop_loses_them(tmp_path, memory_run):
+    fed = DropFed(tmp_path)
+    ok(fed.serve())
+    for name in fed.names:
+        ok(fed.client(name))
+    kept = fed.home / "state" / "accepted" / "r0000"
+    # killed mid-aggregation: c0's update is accepted (and kept by the server), c1's not read yet
+    killed(fed.serve(kill="accepted:c0:r0000-p0"))
+    assert (kept / "c0" / "r0000-p0.update.safetensors").read_bytes() == fed.update("c0", 0).read_bytes()
+    # the drop loses c0's update; the restarted server aggregates the copy it kept, publishes the broadcast and is
+    # killed before the round's checkpoint
+    fed.update("c0", 0).unlink()
+    bc0 = fed.layout.broadcast_path(0, 0)
+    killed(fed.serve(kill=f"wrote:*/{bc0.relative_to(fed.home)}"))
+    published = bc0.read_bytes()
+    assert not (fed.run / "checkpoints" / "latest.json").exists()
+    # the robots apply the broadcast and forget their own copies; the drop then loses every update of the phase
+    for name in fed.names:
+        assert "applied 1 broadcast" in ok(fed.client(name))
+        assert not (fed.home / "bundles" / name / "state" / "sent" / "r0000-p0.update.safetensors").exists()
+    fed.update("c1", 0).unlink()
+    # the replay takes both updates from the server's state directory: round 0 closes as before, once
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())
+    assert bc0.read_bytes() == published
+    assert not kept.exists(), "kept files are dropped once their round is checkpointed"
+    for name in fed.names:
+        ok(fed.client(name))
+    assert "federation finished" in ok(fed.serve())
+    assert_same_run(fed.run, memory_run("fedavg"))       # the ledger too: nothing lost, nothing counted twice
+    assert not (fed.home / "state" / "accepted").exists() or not any((fed.home / "state" / "accepted").iterdir())
+    assert list_quarantine(fed.layout) == []
+
+
 # -- a hostile drop ------------------------------------------------------------------------------------------------------
 
 class _Bomb:
@@ -447,3 +481,14 @@ def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, mem
     assert_same_run(fed.run, ref)
     assert_same_model(fed.run / "final_clients.safetensors", ref / "final_clients.safetensors")
     assert list_quarantine(fed.layout) == []
+
+
+def test_a_client_pointed_at_another_federations_drop_says_so_in_one_line(tmp_path):
+    a, b = DropFed(tmp_path / "a"), DropFed(tmp_path / "b")
+    ok(a.serve())
+    ok(b.serve())
+    res = a.client("c0", drop=b.drop)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    fed_a, fed_b = read_bundle(a.home / "bundles" / "c0").federation, read_bundle(b.home / "bundles" / "c0").federation
+    assert f"this drop belongs to federation '{fed_b}', the bundle to '{fed_a}'" in res.stderr
+    assert not (a.home / "bundles" / "c0" / "state" / "client_state.safetensors").exists()

@@ -23,8 +23,8 @@ from modfl.errors import UserError
 from modfl.transports.filedrop import (
     DropLayout, Incomplete, Limits, Rejected, check_client_id, digest, enroll, fingerprint, generate_key,
     init_server_state, inside, list_quarantine, load_private_key, load_server_state, open_message, pack, peek,
-    public_from_hex, public_hex, publish, quarantine, read_bundle, read_federation_file, resolve, save_private_key,
-    scan, spec_of, tensors_digest, write_federation_file,
+    public_from_hex, public_hex, publish, quarantine, read_bundle, resolve, save_private_key,
+    scan, spec_of, tensors_digest,
 )
 from modfl.transports.filedrop.atomic import temp_path_for
 
@@ -502,23 +502,6 @@ def test_layout_paths_stay_inside_the_drop(tmp_path):
     assert lay.listed_clients() == ["c1", "c2"]                  # and is not listed as a client
 
 
-def test_federation_file(tmp_path, server_key):
-    lay = DropLayout(tmp_path)
-    write_federation_file(lay, FED, server_key)
-    info = read_federation_file(lay, server_key.public_key())
-    assert info.federation == FED and info.server_key == public_hex(server_key)
-    with pytest.raises(UserError, match="not the bundle's"):
-        read_federation_file(lay, generate_key().public_key())
-    doc = json.loads(lay.federation_file.read_text())
-    lay.federation_file.write_text(json.dumps(dict(doc, federation="fed-evil")))
-    with pytest.raises(UserError, match="signature is invalid"):
-        read_federation_file(lay, server_key.public_key())
-    lay.federation_file.write_text("{garbage")
-    with pytest.raises(UserError, match="garbled"):
-        read_federation_file(lay)
-
-
-# -- keys ---------------------------------------------------------------------------------------------------------------
 def test_private_keys_are_saved_0600_atomically_and_load_back(tmp_path):
     k = generate_key()
     p = tmp_path / "state" / "server.key"

@@ -10,7 +10,7 @@ from modfl.transports.filedrop.keys import (
     fingerprint, generate_key, load_private_key, public_from_hex, public_hex, save_private_key,
 )
 from modfl.transports.filedrop.layout import (
-    DropLayout, FederationInfo, inside, read_federation_file, resolve, scan, scan_links, write_federation_file,
+    DropLayout, inside, resolve, scan, scan_links,
 )
 from modfl.transports.filedrop.message import (
     DEFAULT_LIMITS, Incomplete, Limits, Message, Rejected, digest, open_message, pack, peek, publish, spec_of,

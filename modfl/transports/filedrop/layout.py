@@ -1,7 +1,7 @@
 """The drop folder's layout and path helpers (docs/filedrop.md, "Directory layout").
 
     DROP/
-      federation.json                         federation id + the server's public key, signed by the server
+      config.safetensors                      the run's configuration and client order, signed by the server
       rounds/r0003/p1/work.safetensors        server: what phase 1 of round 3 trains (+ the tensors to download)
       rounds/r0003/p1/broadcast.safetensors   server: the model tensors sent after the phase closed
       clients/<cid>/inbox/r0003-p1.work.safetensors     server -> one client (per-client work, e.g. its own model)
@@ -17,21 +17,16 @@ ends up outside the drop. Temporary names (`.name.<random>.tmp`) are skipped by 
 
 from __future__ import annotations
 
-import json
 import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 from modfl.errors import UserError
-from modfl.transports.filedrop import keys as _keys
-from modfl.transports.filedrop.atomic import atomic_write, is_temp_name
-from modfl.transports.filedrop.names import check_client_id, check_federation_id
+from modfl.transports.filedrop.atomic import is_temp_name
+from modfl.transports.filedrop.names import check_client_id
 
-FEDERATION_FILE = "federation.json"
 SUFFIX = ".safetensors"
-_FED_DOMAIN = b"modfl-drop-federation-v1\n"
 
 
 def _nonneg(v: object, what: str) -> int:
@@ -56,10 +51,6 @@ class DropLayout:
         object.__setattr__(self, "root", Path(self.root))
 
     # -- fixed places ----------------------------------------------------------------------------------------------------
-    @property
-    def federation_file(self) -> Path:
-        return self.root / FEDERATION_FILE
-
     @property
     def rounds_dir(self) -> Path:
         return self.root / "rounds"
@@ -178,50 +169,3 @@ def scan_links(directory: Path) -> list[Path]:
         return sorted(Path(e.path) for e in os.scandir(directory) if e.is_symlink())
     except FileNotFoundError:
         return []
-
-
-# -- the federation file -------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FederationInfo:
-    federation: str
-    server_key: str          # hex public key
-    fingerprint: str
-
-
-def _fed_signed(fields: dict) -> bytes:
-    return _FED_DOMAIN + json.dumps(fields, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode("ascii")
-
-
-def write_federation_file(layout: DropLayout, federation: str, server_key: _keys.Ed25519PrivateKey) -> None:
-    """Announce the federation in the drop. It is informative (clients trust the server key from their bundle, never
-    from the drop), signed so that a client can tell a swapped file from a wrong bundle."""
-    fields = {"modfl_drop": "1", "federation": check_federation_id(federation),
-              "server_key": _keys.public_hex(server_key)}
-    doc = dict(fields, signature=_keys.sign(server_key, _fed_signed(fields)))
-    atomic_write(layout.federation_file, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
-
-
-def read_federation_file(layout: DropLayout, server_key: _keys.Ed25519PublicKey | None = None) -> FederationInfo:
-    """Read `federation.json`; with `server_key` (the bundle's) the file must be signed by it and name that key."""
-    path = layout.federation_file
-    try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        raise UserError(f"{path}: no federation file; is {layout.root} a drop made by `modfl drop init`?") from None
-    if not stat.S_ISREG(st.st_mode) or st.st_size > 64 << 10:
-        raise UserError(f"{path}: not a regular file of a few hundred bytes; the drop's federation file is damaged")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        fields = {k: doc[k] for k in ("modfl_drop", "federation", "server_key")}
-        sig = doc["signature"]
-    except (ValueError, KeyError, TypeError):
-        raise UserError(f"{path}: garbled federation file (not the JSON written by `modfl drop init`)") from None
-    check_federation_id(fields["federation"])
-    pub = _keys.public_from_hex(fields["server_key"], f"{path}: server_key")
-    if server_key is not None:
-        if _keys.public_hex(server_key) != fields["server_key"]:
-            raise UserError(f"{path}: the drop's server key {_keys.fingerprint(pub)} is not the bundle's "
-                            f"{_keys.fingerprint(server_key)}; wrong drop folder or wrong bundle")
-    if not _keys.verify(pub, sig, _fed_signed(fields)):
-        raise UserError(f"{path}: the federation file's signature is invalid (altered or damaged)")
-    return FederationInfo(fields["federation"], fields["server_key"], _keys.fingerprint(pub))

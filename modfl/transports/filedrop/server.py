@@ -28,7 +28,8 @@ from modfl.transports.filedrop.atomic import atomic_write, fsync_dir
 from modfl.transports.filedrop.enrolment import ServerState
 from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
-from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, publish,
+from modfl.transports.filedrop.keys import fingerprint
+from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, peek, publish,
                                                spec_of, tensors_digest)
 from modfl.transports.filedrop.names import SERVER
 from modfl.transports.filedrop.quarantine import quarantine
@@ -71,6 +72,17 @@ def read_config(layout: DropLayout, federation: str, server_key) -> tuple[dict, 
         # Incomplete (a UserError: one line for a single step) so that a watching client waits for it instead
         raise Incomplete(f"{path}: not there yet (the server has not published the federation, or the drop is still "
                         "syncing); try again later") from None
+    except Rejected as e:
+        # the drop's own (unverified) word on whose it is, only to tell a wrong drop folder from a wrong bundle
+        try:
+            theirs = peek(path).get("federation")
+        except (Incomplete, Rejected):
+            theirs = None
+        if theirs is not None and theirs != federation:
+            raise UserError(f"{path}: this drop belongs to federation {theirs[:40]!r}, the bundle to {federation!r}; "
+                            "wrong drop folder or wrong bundle") from None
+        raise UserError(f"{path}: refused ({e.reason}); not the configuration of this bundle's server "
+                        f"({fingerprint(server_key)}): wrong bundle, or the file was altered") from None
     return dict(msg.body["config"]), list(msg.body["clients"])
 
 
