@@ -5,8 +5,9 @@ verified and accumulated from the drop by the filedrop transport, against the in
     .venv/bin/python bench/bench_filedrop_server.py [--clients 20] [--repeats 3] [--dir DIR]
 
 `drop` is `FileDropTransport.run_phase` exactly as `modfl drop serve` runs it (signature, enrolled key, round/phase/base
-binding, sample cap, tensor spec, payload digest, finiteness, the copy out of the read buffer, the quarantine sweep of
-the outboxes), with every reply added to an `UpdateAccumulator` with similarity on (the adaptive method's full phase),
+binding, sample cap, tensor spec, payload digest, finiteness, keeping each accepted file until the round's checkpoint
+(a hard link into the state directory, synced before the phase's broadcast; the kept copies are removed before each
+timed call, so every call pays for keeping all 20), the quarantine sweep of the outboxes, an empty broadcast), with every reply added to an `UpdateAccumulator` with similarity on (the adaptive method's full phase),
 in client-id order as the federation loop does. `memory` feeds that accumulator the same tensors. `raw` is the
 unchecked baseline: `safetensors.torch.load_file` of each file + the same accumulation. The updates are written once
 before timing (not timed: that is the clients' cost, see bench_filedrop.py), so the files are read from the page cache:
@@ -81,7 +82,9 @@ def main():
                 acc.add(reply.client_id, reply.num_samples, reply.update)
                 n += 1
             assert n == a.clients
-            return acc.finalize()
+            agg = acc.finalize()
+            tr.broadcast(tuple(range(a.clients)), {})     # closes the phase: the kept files are synced first
+            return agg
 
         def in_memory():
             acc = UpdateAccumulator(groups, template, similarity=True)
@@ -101,6 +104,7 @@ def main():
         best = {"drop": float("inf"), "memory": float("inf"), "raw": float("inf")}
         for _ in range(a.repeats):
             for name, fn in (("drop", via_drop), ("memory", in_memory), ("raw", raw)):
+                tr._prune_accepted(None)          # untimed: a fresh phase, nothing kept yet
                 t0 = time.perf_counter()
                 fn()
                 best[name] = min(best[name], time.perf_counter() - t0)

@@ -257,7 +257,7 @@ def test_accepted_updates_survive_a_kill_before_the_checkpoint_even_when_the_dro
     kept = fed.home / "state" / "accepted" / "r0000"
     # killed mid-aggregation: c0's update is accepted (and kept by the server), c1's not read yet
     killed(fed.serve(kill="accepted:c0:r0000-p0"))
-    assert (kept / "c0" / "r0000-p0.update.safetensors").read_bytes() == fed.update("c0", 0).read_bytes()
+    assert (kept / "c0.r0000-p0.update.safetensors").read_bytes() == fed.update("c0", 0).read_bytes()
     # the drop loses c0's update; the restarted server aggregates the copy it kept, publishes the broadcast and is
     # killed before the round's checkpoint
     fed.update("c0", 0).unlink()

@@ -106,6 +106,7 @@ class FileDropTransport(Transport):
         self._phase: tuple[int, int, str, str, tuple[int, ...]] | None = None
         self._absent: tuple[int, ...] = ()
         self._models: tuple[int, dict[int, dict[str, torch.Tensor]]] | None = None
+        self._unsynced: list[Path] = []
         update_bytes = sum(t.numel() * t.element_size() for t in template.values())
         self.limits = Limits(max_file_bytes=update_bytes + HEADER_SLACK)
         layout.create(self.names)
@@ -150,7 +151,7 @@ class FileDropTransport(Transport):
         once the broadcast arrived, a sync tool removed it). The kept file is the one verified, so what is kept is
         what was accepted, whatever replaced the drop's file meanwhile."""
         key = self.st.client_key(name)
-        kept = self._accepted_dir / f"r{r:04d}" / name / path.name
+        kept = self._accepted_dir / f"r{r:04d}" / f"{name}.{path.name}"
         if kept.exists():
             try:
                 msg = open_message(kept, key, expect, self.limits, spec=spec)
@@ -187,14 +188,27 @@ class FileDropTransport(Transport):
             quarantine(self.layout, path, reason)
             return None
         if src == kept:
-            # durable before the aggregation uses it: a power cut must not lose what a replay will look for
-            fd = os.open(kept, os.O_RDONLY)
+            self._unsynced.append(kept)
+        return msg
+
+    def _sync_kept(self) -> None:
+        """Make the kept files durable before anything built from them is published (a broadcast, an evaluation): a
+        power cut must not lose what a replay of that output will look for. Once per phase, not per file: one
+        directory sync for all of them, and fsyncing a hard link of a file the client already synced costs nothing."""
+        dirs = set()
+        for f in self._unsynced:
+            try:
+                fd = os.open(f, os.O_RDONLY)
+            except FileNotFoundError:
+                continue
             try:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-            fsync_dir(kept.parent)
-        return msg
+            dirs.add(f.parent)
+        for d in sorted(dirs):
+            fsync_dir(d)
+        self._unsynced = []
 
     # -- Transport -----------------------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
@@ -296,6 +310,7 @@ class FileDropTransport(Transport):
         # counts the bytes of the participants only)
         body = {"clients": [self.names[c] for c in planned], "participants": [self.names[c] for c in clients]}
         data = pack("broadcast", dict(tensors), self._fields(r, p, name, wd, body), self.st.key)
+        self._sync_kept()
         self._publish_once(self.layout.broadcast_path(r, p), data)
 
     def absent(self) -> tuple[int, ...]:
@@ -334,6 +349,7 @@ class FileDropTransport(Transport):
                     got[c] = dict(msg.tensors)
             self._sweep(r, None)
             if not pending:
+                self._sync_kept()
                 self._models = (r, got)
                 return got
             if self.once:
