@@ -483,9 +483,13 @@ def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, mem
     assert list_quarantine(fed.layout) == []
 
 
-def test_a_client_pointed_at_another_federations_drop_says_so_in_one_line(tmp_path):
+def test_a_stray_file_is_reported_and_a_client_at_another_federations_drop_is_told_so(tmp_path):
     a, b = DropFed(tmp_path / "a"), DropFed(tmp_path / "b")
-    ok(a.serve())
+    (a.layout.outbox("c0") / "notes.txt").write_text("not an update")
+    res = a.serve()
+    ok(res)
+    # every file the server moves aside is said as it happens, not only listed by status
+    assert "quarantined clients/c0/outbox/notes.txt: not an update file" in res.stderr, res.stderr
     ok(b.serve())
     res = a.client("c0", drop=b.drop)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr

@@ -157,6 +157,9 @@ class FileDropTransport(Transport):
                 msg = open_message(kept, key, expect, self.limits, spec=spec)
                 if check is not None:
                     check(msg)
+                # synced again before this run publishes anything from it: a `serve --once` that kept it may have
+                # exited waiting, before any sync
+                self._unsynced.append(kept)
                 return msg
             except (Incomplete, Rejected):
                 kept.unlink(missing_ok=True)       # not ours (the state directory was tampered with): read the drop
@@ -292,15 +295,20 @@ class FileDropTransport(Transport):
         """Quarantine what has no business in the drop: files in unenrolled clients' folders, and files in enrolled
         outboxes that are not an update for a phase up to the current one (late updates of closed phases stay where
         they are: they are never read again, and `modfl drop status` lists them as late)."""
+        def put_aside(f: Path, reason: str) -> None:
+            # said as it happens, like a rejected update: the operator sees every file the server moves
+            if quarantine(self.layout, f, reason) is not None:
+                self.log(f"quarantined {f.relative_to(self.layout.root).as_posix()}: {reason}")
+
         for name in self.layout.listed_clients():
             if name not in self.st.clients:
                 for f in list(scan(self.layout.client_dir(name))) + list(scan(self.layout.outbox(name))):
-                    quarantine(self.layout, f, f"client {name!r} is not enrolled in federation {self.st.federation}")
+                    put_aside(f, f"client {name!r} is not enrolled in federation {self.st.federation}")
                 continue
             for f in scan(self.layout.outbox(name)):
                 if not _is_outbox_name(f.name, r):
-                    quarantine(self.layout, f, "not an update file for a phase of this federation (expected "
-                                               "rNNNN-pK.update.safetensors or rNNNN.model.safetensors)")
+                    put_aside(f, "not an update file for a phase of this federation (expected "
+                                 "rNNNN-pK.update.safetensors or rNNNN.model.safetensors)")
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         assert self._phase is not None
