@@ -37,7 +37,9 @@ STRATEGIES = {
 }
 
 
-def modfl(*args, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+def modfl(*args, env: dict | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
+    # 900 s: on the shared 2-core machine at load ~6 one `modfl train --transport filedrop` of the toy (4 client
+    # processes, each importing torch from a contended disk) took over 300 s
     # wide columns: rich wraps tables at 80 in a pipe, which would split the cells the tests read
     e = {k: v for k, v in os.environ.items() if k != "MODFL_DROP_KILL"}
     e.update(COLUMNS="250", **(env or {}))
