@@ -103,6 +103,35 @@ def test_similarity_agrees_to_1e_7_on_3m_element_modules():
         assert abs(res.similarity[m] - ref[m]) <= 1e-7 * abs(ref[m]), (m, res.similarity[m], ref[m])
 
 
+def test_many_small_tensors_agree_with_float64_and_keep_their_own_storage():
+    # a state-dict-like layout: small keys (folded as one flat vector) between big ones, in several modules, with
+    # buffers left out of S_m in the middle of a module, an empty tensor, a float64 key and more clients than one block
+    g = torch.Generator().manual_seed(5)
+    shapes = {"a.conv": (64, 3, 3), "a.bn.w": (64,), "a.bn.mean": (64,), "a.big": (300, 200), "a.empty": (0,),
+              "a.bias": (200,), "b.w": (40_000,), "b.bias": (7,), "c.bn.mean": (16,), "c.w": (16, 16)}
+    dtypes = {"a.bias": torch.float64}
+    modules = {"a": ["a.conv", "a.bn.w", "a.bn.mean", "a.big", "a.empty", "a.bias"], "b": ["b.w", "b.bias"],
+               "c": ["c.bn.mean", "c.w"]}
+    params = [k for k in shapes if "mean" not in k]
+    common = {k: torch.randn(s, generator=g, dtype=dtypes.get(k, torch.float32)) for k, s in shapes.items()}
+    weights = [3, 9, 4, 12, 8, 1, 6, 2, 5, 7, 10]
+    updates = [{k: 0.8 * common[k] + torch.randn(s, generator=g, dtype=common[k].dtype) for k, s in shapes.items()}
+               for _ in weights]
+    res = aggregate(modules, updates, weights, similarity_keys=params)
+    ref = reference_similarity(updates, weights, {m: [k for k in ks if k in params] for m, ks in modules.items()})
+    for m in modules:
+        # 3e-8, not 1e-8: A and U are float32 sums, which round at ~2e-8 on a few thousand elements (the key-by-key
+        # fold before the flat layout gave the same 1.9e-8 on module a)
+        assert abs(res.similarity[m] - ref[m]) <= 3e-8 * abs(ref[m]), (m, res.similarity[m], ref[m])
+    total = sum(weights)
+    for k in shapes:
+        want = sum(w * u[k].double() for w, u in zip(weights, updates)) / total
+        assert res.update[k].dtype == common[k].dtype and res.update[k].shape == shapes[k]
+        assert torch.allclose(res.update[k].double(), want, rtol=0, atol=1e-5), k
+    ptrs = [t.untyped_storage().data_ptr() for t in res.update.values() if t.numel()]
+    assert len(set(ptrs)) == len(ptrs), "results share storage (safetensors refuses to save those)"
+
+
 def test_fedlama_spread_at_relative_spread_1e_4():
     # clients agree closely: sum_c p_c ||dw_c - G||^2 is 1e-4 of ||G||^2 on a 1 M-element layer; the moment form
     # sum_c p_c ||dw_c||^2 - ||G||^2 cancels four digits, which float32 norms could not afford (26 % error before)

@@ -44,7 +44,7 @@ from typing import Collection, Mapping, Sequence
 
 import torch
 
-from modfl.core.numerics import SqNorms, dot_sum64
+from modfl.core.numerics import SqNorms, dot_sum64, reduced_whole
 from modfl.errors import UserError
 
 
@@ -54,6 +54,16 @@ _SQ_MAX = float(torch.finfo(torch.float32).max)
 #: updates folded into the sums per pass, and the slice length of that pass (256 KiB of float32 per update)
 BLOCK = 8
 CHUNK = 1 << 16
+
+
+def similarity_keys(param_keys: Collection[str], buffers: bool = False) -> frozenset[str] | None:
+    """The keys S_m is taken over, for `UpdateAccumulator(similarity_keys=...)`: the model's parameters, or every
+    travelling key (None) when a phase asks for its floating-point buffers too (`Phase.similarity_buffers`).
+
+    The one place the rule lives, so the federation and the strategy kit's driver measure the same S_m
+    (docs/architecture.md, "The math": buffers' changes are large and alike on every client and would swamp the signal).
+    """
+    return None if buffers else frozenset(param_keys)
 
 
 class UpdateRejected(UserError):
@@ -93,17 +103,38 @@ class UpdateAccumulator:
         self._shape = {k: tuple(template[k].shape) for k in self.keys}
         self._dtype = {k: template[k].dtype for k in self.keys}
         self._acc = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys}
-        self._norms = SqNorms([math.prod(self._shape[k]) for k in self.keys])     # float64-accurate, planned once
-        # keys that fit one slice are folded with one foreach call per update and module (models have hundreds of
-        # small tensors: biases, norms, small convs); larger keys are walked slice by slice
-        self._small = {m: [k for k in ks if math.prod(self._shape[k]) <= CHUNK] for m, ks in self.modules.items()}
-        self._large = {m: [k for k in ks if math.prod(self._shape[k]) > CHUNK] for m, ks in self.modules.items()}
-        self._unit = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys
+        # Small keys (those `SqNorms` reduces whole: models have hundreds of them, biases, norms, small convs) live in
+        # one flat A and one flat U, ordered by module and, within a module, S_m's keys first, so that each module's
+        # share is one slice. The norm pass already gathers an update's small tensors into one vector; folding that
+        # vector costs one call per update (and one per module for U) instead of one per key, which on the `paper`
+        # preset's 198 small tensors was most of the cost of the float64-accurate norms (docs/BENCHMARKS.md). Per
+        # element the additions are the same, in the same client order, as key by key.
+        numel = {k: math.prod(self._shape[k]) for k in self.keys}
+        self._flat_keys = [k for m, ks in self.modules.items() for sim_first in (True, False) for k in ks
+                           if reduced_whole(numel[k]) and (k in self._sim_keys) == sim_first]
+        self._large = {m: [k for k in ks if not reduced_whole(numel[k])] for m, ks in self.modules.items()}
+        self._norm_keys = self._flat_keys + [k for ks in self._large.values() for k in ks]
+        self._norms = SqNorms([numel[k] for k in self._norm_keys])     # float64-accurate, planned once
+        assert self._norms.small == list(range(len(self._flat_keys)))  # the gather's head is the flat layout
+        self._flat_numel = [numel[k] for k in self._flat_keys]
+        self._flat_sim: dict[str, tuple[int, int]] = {}                # module -> its S_m keys' slice of the flat U
+        pos = 0
+        for m, ks in self.modules.items():
+            n_sim = sum(numel[k] for k in ks if reduced_whole(numel[k]) and k in self._sim_keys)
+            self._flat_sim[m] = (pos, pos + n_sim)
+            pos += sum(numel[k] for k in ks if reduced_whole(numel[k]))
+        n_flat = sum(self._flat_numel)
+        self._flat_acc = torch.zeros(n_flat, dtype=acc_dtype) if self._flat_keys else None
+        n_flat_sim = max((e for _, e in self._flat_sim.values()), default=0)
+        self._flat_unit = torch.zeros(n_flat, dtype=acc_dtype) if similarity and n_flat_sim else None
+        self._acc = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for ks in self._large.values() for k in ks}
+        self._unit = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for ks in self._large.values() for k in ks
                       if k in self._sim_keys} if similarity else {}
         self._sqw = {k: 0.0 for k in self.keys}
         self._sq = {k: 0.0 for k in self.keys}
         self._weights: dict[int, float] = {}
-        self._pending: list[tuple[float, dict[str, float], Mapping[str, torch.Tensor]]] = []
+        # (weight, 1/||dw_m|| per module, the update, its small tensors as one flat vector)
+        self._pending: list[tuple[float, dict[str, float], Mapping[str, torch.Tensor], torch.Tensor | None]] = []
         self._acc_dtype = acc_dtype
         self._last_id = -1
         self._done = False
@@ -111,7 +142,8 @@ class UpdateAccumulator:
     # -- accounting helpers (used by tests and benchmarks) -------------------------------------------------------
     def buffers(self) -> list[torch.Tensor]:
         """The model-sized buffers this accumulator owns (constant in the number of clients)."""
-        return list(self._acc.values()) + list(self._unit.values())
+        flat = [t for t in (self._flat_acc, self._flat_unit) if t is not None]
+        return flat + list(self._acc.values()) + list(self._unit.values())
 
     @property
     def pending(self) -> int:
@@ -134,7 +166,8 @@ class UpdateAccumulator:
         # one pass per tensor gives its squared norm, which doubles as the finiteness check (a NaN/Inf anywhere, or a
         # magnitude so large that the squares overflow float32, makes it non-finite or too large); it runs before
         # anything is accumulated, so a rejected update leaves the sums untouched
-        sq = dict(zip(self.keys, self._norms([update[k] for k in self.keys])))
+        sqs, small = self._norms.with_small([update[k] for k in self._norm_keys])
+        sq = dict(zip(self._norm_keys, sqs))
         for k in self.keys:
             if not sq[k] <= _SQ_MAX:
                 raise UpdateRejected(f"client {client_id}: tensor {k} contains NaN/Inf or values too large to average")
@@ -145,7 +178,7 @@ class UpdateAccumulator:
         for mod, ks in self.sim_modules.items():
             norm = math.sqrt(sum(sq[k] for k in ks))
             inv[mod] = 1.0 / norm if norm > 0 else 0.0
-        self._pending.append((a, inv, update))
+        self._pending.append((a, inv, update, small))
         self._weights[client_id] = a
         self._last_id = client_id
         if len(self._pending) == BLOCK:
@@ -159,25 +192,24 @@ class UpdateAccumulator:
         per client, and each update is read from memory once: traffic per client drops from ~7 to ~2 + 4/BLOCK model
         sizes (the norm pass, the update read, A and U amortised). Clients are still added in client-id order, so the
         result is deterministic and, per element, the same sequence of float additions as the one-by-one form.
-        Keys no larger than one slice are already cache-sized: they go through foreach calls (one per update and
-        module for A, one for U), which saves the Python loop over hundreds of small tensors.
+        The small keys are cache-sized as a whole: their flat vector is added with one call per update (A) and one
+        per update and module (U).
         """
         if not self._pending:
             return
+        if self._flat_acc is not None:
+            sim_slices = [(m, s, e) for m, (s, e) in self._flat_sim.items() if e > s] if self._flat_unit is not None \
+                else []
+            for a, inv, _, small in self._pending:
+                self._flat_acc.add_(small, alpha=a)
+                for m, s, e in sim_slices:
+                    if inv[m]:
+                        self._flat_unit[s:e].add_(small[s:e], alpha=inv[m])
         for mod in self.modules:
-            small = self._small[mod]
-            if small:
-                accs = [self._acc[k] for k in small]
-                small_u = [k for k in small if k in self._unit]
-                units = [self._unit[k] for k in small_u]
-                for a, inv, u in self._pending:
-                    torch._foreach_add_(accs, [u[k] for k in small], alpha=a)
-                    if units and inv[mod]:
-                        torch._foreach_add_(units, [u[k] for k in small_u], alpha=inv[mod])
             for k in self._large[mod]:
                 acc = self._acc[k].view(-1)
                 unit = self._unit[k].view(-1) if k in self._unit else None
-                flat = [(a, inv[mod] if unit is not None else 0.0, u[k].reshape(-1)) for a, inv, u in self._pending]
+                flat = [(a, inv[mod] if unit is not None else 0.0, u[k].reshape(-1)) for a, inv, u, _ in self._pending]
                 n = acc.numel()
                 for i in range(0, n, CHUNK):
                     j = min(n, i + CHUNK)
@@ -212,13 +244,26 @@ class UpdateAccumulator:
         self._done = True
         total = sum(self._weights.values())
         n = len(self._weights)
+        if self._flat_acc is not None:
+            # back to one tensor per key; clones, so that no two results share storage (safetensors refuses those)
+            self._flat_acc.div_(total)
+            parts = self._flat_acc.split(self._flat_numel)
+            self._acc.update({k: p.view(self._shape[k]).clone() for k, p in zip(self._flat_keys, parts)})
+            if self._flat_unit is not None:
+                parts = self._flat_unit.split(self._flat_numel)
+                self._unit.update({k: p.view(self._shape[k]) for k, p in zip(self._flat_keys, parts)
+                                   if k in self._sim_keys})
+            self._flat_acc = self._flat_unit = None
         update: dict[str, torch.Tensor] = {}
-        for k, a in self._acc.items():
-            a.div_(total)                      # in place: A_m becomes G_m, no extra buffer
+        flat_keys = set(self._flat_keys)
+        for k in self.keys:
+            a = self._acc[k]
+            if k not in flat_keys:
+                a.div_(total)                  # in place: A_m becomes G_m, no extra buffer
             update[k] = a if a.dtype == self._dtype[k] else a.to(self._dtype[k])
         sim: dict[str, float | None] = {}
         if self.similarity:
-            gsq = dict(zip(self.keys, self._norms([self._acc[k] for k in self.keys])))
+            gsq = dict(zip(self._norm_keys, self._norms([self._acc[k] for k in self._norm_keys])))
             for mod, ks in self.sim_modules.items():
                 g2 = sum(gsq[k] for k in ks)
                 dot = dot_sum64([self._acc[k] for k in ks], [self._unit[k] for k in ks])

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
+from torch._utils import _flatten_dense_tensors
 
 #: row length of the blocked reductions (float32 partial sums over ROW elements, then float64 across rows)
 ROW = 2048
@@ -21,6 +23,11 @@ ROW = 2048
 ROWS_MIN = 16
 #: slice length for the products of a dot (cache-sized: 256 KiB of float32)
 CHUNK = 1 << 16
+
+
+def reduced_whole(numel: int) -> bool:
+    """Whether `SqNorms` reduces a tensor of `numel` elements in float64 outright (too few rows to average out)."""
+    return numel < ROWS_MIN * ROW
 
 
 class SqNorms:
@@ -31,8 +38,13 @@ class SqNorms:
     average out over the rows). Smaller tensors and the leftover elements of the rows are gathered into one float64
     vector and summed there per tensor (they are small, so the float64 work is cheap, and four kernel calls serve all
     of them; a float32 norm would keep its own ~2e-7 rounding there). The plan is made once per shape list, so a call
-    costs a few Python operations per tensor.
+    costs a few Python operations per tensor. A plan owns a work buffer: one plan per caller, not shared across threads.
     A NaN/Inf anywhere gives a non-finite result; so do float32 values whose squares overflow (a row norm is inf then).
+
+    The gather is one C++ call (`_flatten_dense_tensors`: view and concatenate) and the per-tensor sums one numpy
+    `reduceat`, because on a state dict of ~200 small tensors one torch call per tensor (a reshape, a norm) costs more
+    than reading their elements: ~1-3 us each, measured on the `paper` preset (docs/BENCHMARKS.md). `with_small` hands
+    the gathered small tensors back, so the accumulator can fold them with one call per update as well.
     """
 
     def __init__(self, numels: Sequence[int]):
@@ -41,7 +53,7 @@ class SqNorms:
         self.small: list[int] = []                 # whole tensors reduced in float64
         self.tails: list[tuple[int, int]] = []     # (index, first element of the leftover) of big tensors
         for i, n in enumerate(numels):
-            m = n - n % ROW if n >= ROWS_MIN * ROW else 0
+            m = 0 if reduced_whole(n) else n - n % ROW
             if m:
                 self.big.append((i, m))
                 if m < n:
@@ -50,13 +62,29 @@ class SqNorms:
                 self.small.append(i)
         self._row_counts = torch.tensor([m // ROW for _, m in self.big], dtype=torch.long)
         self._rest_owner = self.small + [i for i, _ in self.tails]
-        self._rest_counts = torch.tensor([numels[i] for i in self.small] + [numels[i] - m for i, m in self.tails],
-                                         dtype=torch.long)
+        counts = np.array([numels[i] for i in self.small] + [numels[i] - m for i, m in self.tails], dtype=np.int64)
+        #: elements of the gathered small tensors (the head of the gather; the big tensors' leftovers follow)
+        self.small_numel = int(counts[:len(self.small)].sum())
+        # numpy's reduceat gives a zero-length segment the next element rather than 0 (and refuses an offset at the
+        # end), so only the non-empty segments are reduced; the empty ones keep their 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self._nonempty = np.flatnonzero(counts > 0)
+        self._starts = starts[self._nonempty]
+        # the float64 squares go to one buffer per plan: a fresh one per call (a few MB on a model of hundreds of small
+        # tensors) came from the kernel each time and its page faults cost as much as the squares (measured)
+        self._sq = torch.empty(int(counts.sum()), dtype=torch.float64)
 
     def __call__(self, tensors: Sequence[torch.Tensor]) -> list[float]:
+        return self.with_small(tensors)[0]
+
+    def with_small(self, tensors: Sequence[torch.Tensor]) -> tuple[list[float], torch.Tensor | None]:
+        """The squared norms, and the `small` tensors (plan order) flattened into one vector of their promoted dtype
+        (None when there are none). The vector is a copy, or the tensor itself when it is the only small one and has no
+        big neighbour: read it, never write it."""
         if len(tensors) != self.n:
             raise ValueError(f"SqNorms: planned for {self.n} tensors, got {len(tensors)}")
         out = [0.0] * self.n
+        small = None
         if self.big:
             rows = []
             for i, m in self.big:
@@ -70,13 +98,18 @@ class SqNorms:
             for (i, _), v in zip(self.big, sums):
                 out[i] = v
         if self._rest_owner:
-            rest = [tensors[i].reshape(-1) for i in self.small] + [tensors[i].reshape(-1)[m:] for i, m in self.tails]
-            sq = torch.cat(rest).double().square_()
-            sums = [float(sq.sum())] if len(rest) == 1 else \
-                torch.segment_reduce(sq, "sum", lengths=self._rest_counts).tolist()
-            for i, v in zip(self._rest_owner, sums):
-                out[i] += v
-        return out
+            flat = _flatten_dense_tensors([tensors[i] for i in self.small] +
+                                          [tensors[i].reshape(-1)[m:] for i, m in self.tails])
+            # squared in the plan's own float64 buffer, never in place: the gather of a lone tensor is that tensor
+            sq = self._sq
+            sq.copy_(flat)
+            sq.square_()
+            sums = np.add.reduceat(sq.numpy(), self._starts).tolist() if len(self._starts) else []
+            for j, v in zip(self._nonempty.tolist(), sums):
+                out[self._rest_owner[j]] += v
+            if self.small:
+                small = flat[:self.small_numel]
+        return out, small
 
 
 def sq_norms64(tensors: Sequence[torch.Tensor]) -> list[float]:
