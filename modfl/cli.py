@@ -172,6 +172,7 @@ def models(
 ) -> None:
     """The partition table of a model: index, module, parameters, buffers, bytes (what --modules refers to)."""
     from modfl.core import plugins
+    from modfl.core.partition import parameter_keys
     if name is None:
         t = Table(title="models")
         for c in ("name", "task", "presets", "description"):
@@ -190,7 +191,7 @@ def models(
         raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
     model = spec.factory(preset)
     part = model.partition()
-    rows = part.sizes(model.state_dict(), (n for n, _ in model.named_parameters(remove_duplicate=False)))
+    rows = part.sizes(model.state_dict(), parameter_keys(model))
     total = {c: sum(r[c] for r in rows) for c in ("parameters", "buffers", "bytes")}
     trainable = sum(p.numel() for p in model.parameters())
     if as_json:

@@ -35,7 +35,8 @@ def test_loop_cost_and_kit_agree_on_bytes(name, params, label):
     # the test kit drives a fresh instance through the same planner over the same partition and sample counts
     spec = plugins.load("strategies", name)
     drv = StrategyDriver(asm.partition, fed.global_state, num_clients=clients, rounds=rounds,
-                         client_samples=dict(fed.ctx.client_samples), strict_sync=(name != "fedlama"))
+                         client_samples=dict(fed.ctx.client_samples), strict_sync=(name != "fedlama"),
+                         param_keys=fed.param_keys)
     kit_strategy = spec.factory(**params)
     kit_strategy.setup(drv.ctx)
     drv.run(kit_strategy)

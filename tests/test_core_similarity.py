@@ -241,6 +241,42 @@ def test_federation_measures_trainable_parameters_unless_asked(monkeypatch, buff
     assert asm.strategy.similarity_buffers is buffers
 
 
+@pytest.mark.parametrize("buffers", [False, True])
+def test_strategy_kit_driver_measures_what_the_federation_measures(monkeypatch, buffers):
+    # the kit's driver used to take S_m over every key, BatchNorm statistics included, whatever the phase asked
+    from modfl.testing import StrategyDriver, default_model
+    from modfl.testing import driver as driver_mod
+
+    class Recording(_Recording):
+        def finalize(self):
+            res = super().finalize()
+            self.rec["similarity"] = res.similarity
+            return res
+
+    _Recording.log = []
+    monkeypatch.setattr(driver_mod, "UpdateAccumulator", Recording)
+    model = default_model()
+    drv = StrategyDriver.for_model(model, num_clients=3, rounds=2)
+    strategy = ADAPTIVE.factory(**resolve_params(ADAPTIVE.params, {"zeta": 2, "similarity_buffers": buffers},
+                                                 "adaptive"))
+    strategy.setup(drv.ctx)
+    drv.run(strategy)
+    params = {n for n, _ in model.named_parameters()}
+    recs = [r for r in _Recording.log if r["kw"]["similarity"]]
+    assert len(recs) == 2
+    moved_buffers = False
+    for rec in recs:
+        mods = rec["modules"]
+        only_params = {m: [k for k in ks if k in params] for m, ks in mods.items()}
+        want = reference_similarity(rec["updates"], rec["weights"], mods if buffers else only_params)
+        other = reference_similarity(rec["updates"], rec["weights"], only_params if buffers else mods)
+        for m in mods:
+            assert rec["similarity"][m] == pytest.approx(want[m], rel=1e-6, abs=1e-9)
+        # the toy encoder and context have BatchNorm statistics, so counting them changes S_m
+        moved_buffers |= any(abs(want[m] - other[m]) > 1e-3 for m in ("encoder", "context"))
+    assert moved_buffers
+
+
 def test_similarity_buffers_is_a_declared_validated_parameter():
     assert resolve_params(ADAPTIVE.params, {}, "adaptive")["similarity_buffers"] is False
     assert resolve_params(ADAPTIVE.params, {"similarity_buffers": "true"}, "adaptive")["similarity_buffers"] is True

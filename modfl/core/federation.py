@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from modfl.core.accumulator import UpdateAccumulator
+from modfl.core.accumulator import UpdateAccumulator, similarity_keys
 from modfl.core.ledger import CommLedger
-from modfl.core.partition import ModulePartition
+from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhasePlan, build_context, plan_phase
 from modfl.core.rundir import RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
@@ -70,7 +70,7 @@ class Federation:
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
         # S_m measures what training moved: the parameters; buffers travel and count as bytes, but not for S_m
         # unless a phase asks (docs/architecture.md, "The math")
-        self.param_keys = frozenset(n for n, _ in model.named_parameters(remove_duplicate=False))
+        self.param_keys = parameter_keys(model)
         self.client_ids = tuple(range(task.num_clients))
         # weights come from enrolment (what the clients declared), never from reading their data on the server
         if client_samples is None:
@@ -184,7 +184,7 @@ class Federation:
             for k in up_keys:
                 groups.setdefault(self.key_module[k], []).append(k)
             acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
-                                    similarity_keys=None if phase.similarity_buffers else self.param_keys)
+                                    similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []

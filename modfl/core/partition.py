@@ -27,6 +27,12 @@ def is_travelling(t: torch.Tensor) -> bool:
     return t.is_floating_point()
 
 
+def parameter_keys(model: torch.nn.Module) -> frozenset[str]:
+    """The state-dict keys of a model's parameters (shared ones under every name they have in the state dict); the
+    other keys are buffers (docs/architecture.md, "The math" and "Buffers")."""
+    return frozenset(n for n, _ in model.named_parameters(remove_duplicate=False))
+
+
 @dataclass(frozen=True)
 class Module:
     name: str

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Mapping
+from typing import Collection, Mapping
 
 import numpy as np
 import torch
 
-from modfl.core.accumulator import UpdateAccumulator
-from modfl.core.partition import ModulePartition
+from modfl.core.accumulator import UpdateAccumulator, similarity_keys
+from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhaseError, PhasePlan, plan_phase
 from modfl.core.seeding import derive_seed
 from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
@@ -45,16 +45,26 @@ class StrategyDriver:
     strict_sync: clients must hold exactly the server's current version of every tensor they upload an update for
     (they received it and trained only from it). Turn it off for strategies whose clients deliberately keep local,
     un-synced copies (FedLAMA-style intervals, personalised layers).
+
+    param_keys: the model's parameter keys, so that S_m covers what the federation's covers (the parameters, or every
+    travelling key for a phase with `similarity_buffers`; one rule, `modfl.core.accumulator.similarity_keys`). A state
+    dict cannot tell parameters from buffers, so without it every key counts as a parameter; `for_model` passes it.
     """
+
+    @classmethod
+    def for_model(cls, model: torch.nn.Module, **kw) -> "StrategyDriver":
+        """A driver over a model's partition, state dict and parameter keys (what the federation reads from it)."""
+        return cls(model.partition(), model.state_dict(), param_keys=parameter_keys(model), **kw)
 
     def __init__(self, partition: ModulePartition, state: Mapping[str, torch.Tensor], num_clients: int = 4,
                  rounds: int = 4, local_epochs: int = 1, seed: int = 0,
                  client_samples: Mapping[int, int] | None = None, strict_sync: bool = True, max_phases: int = 8,
-                 findings: Findings | None = None):
+                 findings: Findings | None = None, param_keys: Collection[str] | None = None):
         self.ctx: StrategyContext = context_from_state(partition, state, num_clients, rounds, local_epochs,
                                                        client_samples, seed)
         self.partition = partition
         self.template = {k: state[k] for k in self.ctx.key_module}
+        self.param_keys = frozenset(param_keys) if param_keys is not None else frozenset(self.template)
         self.seed = seed
         self.strict_sync = strict_sync
         self.max_phases = max_phases
@@ -156,7 +166,8 @@ class StrategyDriver:
             groups: dict[str, list[str]] = {}
             for k in up:
                 groups.setdefault(self.ctx.key_module[k], []).append(k)
-            acc = UpdateAccumulator(groups, self.template, similarity=phase.similarity, weighting=phase.weighting)
+            acc = UpdateAccumulator(groups, self.template, similarity=phase.similarity, weighting=phase.weighting,
+                                    similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
             for c in clients:
                 acc.add(c, int(self.ctx.client_samples[c]), self._updates(r, pi, c, up))
             agg = acc.finalize()

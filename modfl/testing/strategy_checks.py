@@ -28,7 +28,7 @@ def default_model() -> nn.Module:
 
 def _driver(model: nn.Module | None, f: Findings, **kw) -> StrategyDriver:
     model = model if model is not None else default_model()
-    return StrategyDriver(model.partition(), model.state_dict(), findings=f, **kw)
+    return StrategyDriver.for_model(model, findings=f, **kw)
 
 
 def _run(make: StrategyFactory, driver: StrategyDriver, f: Findings, json_state: bool) -> list[PhaseRecord] | None:
