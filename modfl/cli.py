@@ -264,24 +264,32 @@ def _error(msg: str) -> None:
 
 
 def _interrupted() -> int:
+    """The one line and exit status of an interrupted command: Ctrl-C 130, SIGTERM 143 (128 + signal number)."""
+    import signal
+    from modfl.core.interrupts import received
+    term = received() == signal.SIGTERM
+    what = "terminated" if term else "interrupted"
     if _run_dir is not None:
-        err.print(escape(f"interrupted; the last completed round is checkpointed: resume with "
+        err.print(escape(f"{what}; the last completed round is checkpointed: resume with "
                          f"modfl train --resume {_run_dir}"), highlight=False, soft_wrap=True)
     else:
-        err.print("interrupted", highlight=False)
-    return 130
+        err.print(what, highlight=False)
+    return 143 if term else 130
 
 
 def main() -> None:
     # no OpenMP wait policy is forced: PASSIVE made a 2-thread step 4x slower on a quiet machine, and beside a busy
     # process it is the thread count (auto: the free cores) that keeps a step near its quiet time, not the policy
     # (docs/BENCHMARKS.md, loaded machine)
+    from modfl.core.interrupts import signals_as_interrupts
     from modfl.core.threads import threads_from_env
     _mount_commands()
     threads_from_env()      # a client process started by a run uses the run's thread count
     try:
-        # standalone_mode=False: click returns the exit code of typer.Exit instead of exiting, so it is passed on
-        rc = app(standalone_mode=False)
+        # standalone_mode=False: click returns the exit code of typer.Exit instead of exiting, so it is passed on;
+        # SIGTERM (systemd, docker stop, schedulers) takes Ctrl-C's path instead of killing the process mid-write
+        with signals_as_interrupts():
+            rc = app(standalone_mode=False)
     except UserError as e:
         _error(str(e))
         sys.exit(e.exit_code)
@@ -300,7 +308,7 @@ def main() -> None:
         _error(line)
         sys.exit(2)
     if rc == 130:   # typer turns Ctrl-C into Exit(130), returned (not raised) when not standalone
-        _interrupted()
+        rc = _interrupted()
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

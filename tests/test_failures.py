@@ -85,6 +85,67 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     assert "Traceback" not in err
 
 
+def test_sigterm_exits_143_says_how_to_resume_and_resumes_to_the_same_state(tmp_path):
+    # what systemd, docker stop and job schedulers send: the Ctrl-C path, exit 143, nothing saved lost
+    import torch
+    from safetensors.torch import load_file
+    args = [*TOY, "--rounds", "12", "--seed", "3"]
+    ref = subprocess.run([MODFL, *args, "--out", str(tmp_path / "ref"), "--json"], capture_output=True, text=True,
+                         timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    ref_dir = Path(json.loads(ref.stdout)["run_dir"])
+    proc = subprocess.Popen([MODFL, *args, "--out", str(tmp_path / "term")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not list(tmp_path.glob("term/*/checkpoints/latest.json")):
+        time.sleep(0.01)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    run_dir = next((tmp_path / "term").iterdir())
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert lines[0].startswith("terminated;") and f"modfl train --resume {run_dir}" in err.replace("\n", "")
+    assert not (run_dir / "summary.json").exists(), "terminated before the end, so no summary"
+    done = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["next_round"]
+    assert 1 <= done < 12
+    res = subprocess.run([MODFL, "train", "--resume", str(run_dir), "--json"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    a, b = load_file(str(ref_dir / "final.safetensors")), load_file(str(run_dir / "final.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), "resumed model differs"
+    assert (ref_dir / "ledger.csv").read_text() == (run_dir / "ledger.csv").read_text()
+    phases = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert len([p for p in phases if p["type"] == "phase"]) == 24
+
+
+def test_interrupt_during_a_checkpoint_waits_for_the_whole_checkpoint(tmp_path, monkeypatch):
+    # SIGTERM between the round files and latest.json: the checkpoint is finished, then the run stops
+    from modfl.core import federation as federation_mod
+    from modfl.core.interrupts import Terminated, received, signals_as_interrupts
+    from modfl.session import resolve_config, start_run
+    cfg = resolve_config({"model": "toy", "strategy": "fedavg", "rounds": 3, "clients": 2, "out": str(tmp_path),
+                          "eval_every": 0}, {"samples_per_client": 16}, None)
+    asm, run_dir = start_run(cfg)
+    real_save = federation_mod.save_tensors
+
+    def save_then_signal(path, tensors, meta):
+        real_save(path, tensors, meta)
+        os.kill(os.getpid(), signal.SIGTERM)    # delivered at once; held until the checkpoint is whole
+
+    monkeypatch.setattr(federation_mod, "save_tensors", save_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    with signals_as_interrupts():
+        with pytest.raises(Terminated):
+            asm.federation.run()
+        assert received() == signal.SIGTERM
+    info = json.loads(RunDir(run_dir).latest.read_text())
+    assert info["round"] == 0 and info["next_round"] == 1
+    assert (RunDir(run_dir).checkpoints / info["global"]).exists()
+    assert signal.getsignal(signal.SIGTERM) == before, "the previous SIGTERM handler is back"
+
+
 def test_exit_code_of_typer_exit_is_passed_on(capsys):
     code, out, err = main(capsys, "train", "--strategy", "nope", "--help")
     assert code == 2 and "unknown strategy 'nope'" in err

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from modfl.core.accumulator import UpdateAccumulator, similarity_keys
+from modfl.core.interrupts import uninterrupted
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhasePlan, build_context, plan_phase
@@ -276,6 +277,11 @@ class Federation:
     def _checkpoint(self, r: int) -> None:
         if self.rundir is None:
             return
+        # a Ctrl-C or SIGTERM waits for the whole checkpoint, marker and clean-up included (modfl.core.interrupts)
+        with uninterrupted():
+            self._write_checkpoint(r)
+
+    def _write_checkpoint(self, r: int) -> None:
         rd = self.rundir
         meta = {"round": str(r), "partition": self.partition.to_json(), "config_hash": self.config_hash,
                 "format": "modfl-checkpoint-1"}

@@ -81,10 +81,12 @@ def experiment(
 
         try:
             outcomes = execute(statuses, jobs=jobs, threads=threads, on_update=update)
-        except KeyboardInterrupt:
-            err.print("interrupted; rerun the same command to continue the suite (finished runs are kept, the others "
-                      "resume from their last round)")
-            raise typer.Exit(130)
+        except KeyboardInterrupt as e:
+            from modfl.core.interrupts import Terminated
+            term = isinstance(e, Terminated)        # SIGTERM: 143, as `modfl train` exits (modfl.core.interrupts)
+            err.print(f"{'terminated' if term else 'interrupted'}; rerun the same command to continue the suite "
+                      "(finished runs are kept, the others resume from their last round)")
+            raise typer.Exit(143 if term else 130)
     failed = [o for o in outcomes if o.state == "failed"]
     ran = [o for o in outcomes if o.state == "finished"]
     out.print(f"{len(ran)} trained, {sum(o.state == 'done' for o in outcomes)} already done, {len(failed)} failed; "

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from modfl.core.interrupts import Terminated
 from modfl.core.rundir import atomic_write_text
 from modfl.errors import ConfigError, UserError
 from modfl.experiments.suite import PlannedRun, Suite, config_text
@@ -250,9 +251,15 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
     finished_rounds = sum(planned_rounds(o.run) for o in outcomes)
     try:
         _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         # Ctrl-C reaches the children too (same process group) and `modfl train` stops at once; wait for them so no
-        # run is moved while it still writes, then leave the staged runs for the next invocation to move and resume
+        # run is moved while it still writes, then leave the staged runs for the next invocation to move and resume.
+        # A SIGTERM was sent to this process only: pass it on, so the children checkpoint and stop now rather than
+        # after the 60 s wait (a supervisor's grace period is often 10 s)
+        if isinstance(e, Terminated):
+            for _, p, _, _, _ in running:
+                if p.poll() is None:
+                    p.terminate()
         for _, p, _, fh, _ in running:
             try:
                 p.wait(timeout=60)
