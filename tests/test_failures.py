@@ -422,6 +422,25 @@ def test_auto_threads_use_the_free_cores():
     assert choose_threads(3) == 3
 
 
+def test_auto_threads_ignore_a_momentary_process():
+    # a short-lived process caught in 4 of 7 samples made the old median pick 1 thread on an idle 2-core box
+    from modfl.core.threads import _running_now, free_cores, others_from_samples
+    blip = [0, 1, 1, 0, 1, 1, 0]
+    assert sorted(blip)[len(blip) // 2] == 1          # the old rule: one other process
+    reads = iter(blip + [0] * 18)
+    others = _running_now(read=lambda: next(reads), sleep=lambda s: None)
+    assert others == 0.0 and free_cores(cpus=2, running=others) == 2
+    # a busy process runs in (nearly) every sample and still counts
+    assert others_from_samples([1] * 20 + [0] * 5) == 1.0
+    assert others_from_samples([2, 1, 2, 2, 2, 2, 2, 1]) == 2.0
+    # agreeing samples stop after 7 (start-up stays ~0.1 s); disagreeing ones go on to 25 (~0.5 s)
+    for seq, taken in (([1] * 30, 7), (blip + [0] * 30, 25)):
+        calls = []
+        it = iter(seq)
+        _running_now(read=lambda: calls.append(1) or next(it), sleep=lambda s: None)
+        assert len(calls) == taken
+
+
 def test_auto_threads_honour_an_explicit_omp_num_threads(monkeypatch):
     # a launcher's choice (Ray's per-worker reservation, a user's export) keeps comparable runs on one thread count
     from modfl.core.threads import choose_threads

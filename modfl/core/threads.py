@@ -6,9 +6,14 @@ with 2 threads took 3-11x its quiet time, with 1 thread about its quiet time. Th
 threads (every parallel region wakes sleeping workers), so modfl leaves the policy alone and picks the thread count:
 
 - `threads = 0` (the default, "auto") uses the cores that are actually free: the CPUs this process may run on
-  (`os.sched_getaffinity`) minus the other processes running right now (`/proc/stat` procs_running, the median of
-  a few samples over ~0.1 s; `/proc/loadavg` only where /proc/stat cannot be read), never fewer than 1. The instant
-  count, not the 1-minute load average: the average lags a minute behind a load that just started or stopped.
+  (`os.sched_getaffinity`) minus the other processes running right now (`/proc/stat` procs_running; `/proc/loadavg`
+  only where /proc/stat cannot be read), never fewer than 1. The instant count, not the 1-minute load average: the
+  average lags a minute behind a load that just started or stopped.
+  A process counts only if it runs in at least 3/4 of the samples (the lower quartile of the counts): a busy
+  process is runnable in all of them, whereas a short-lived one (a shell command, a cron job, `ps`) shows in a few.
+  The median of 7 samples over ~0.1 s, used before, gave 1 thread on an idle 2-core box whenever such a process was
+  caught in 4 of them. Sampling stops after 7 samples (~0.12 s) when they all agree, the usual case on a quiet or
+  a steadily busy machine, and goes on to 25 (~0.5 s) when they do not.
 
 Thread counts can change floating-point reduction order, so a run records the count it used and a resume of an
 auto run reuses it (bitwise-exact resume).
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Callable, Sequence
 
 ENV_THREADS = "MODFL_THREADS"
 
@@ -29,23 +35,38 @@ def usable_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _running_now(samples: int = 7, gap_s: float = 0.02) -> float | None:
-    """Median number of runnable processes besides this one (procs_running counts the reader itself)."""
-    vals = []
-    for i in range(samples):
-        try:
-            with open("/proc/stat", encoding="ascii") as f:
-                for line in f:
-                    if line.startswith("procs_running"):
-                        vals.append(int(line.split()[1]) - 1)
-                        break
-        except (OSError, ValueError):
-            return None
-        if i + 1 < samples:
-            time.sleep(gap_s)
-    if not vals:
+def _procs_running() -> int | None:
+    """Runnable processes besides this one (procs_running counts the reader itself); None when unreadable."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("procs_running"):
+                    return int(line.split()[1]) - 1
+    except (OSError, ValueError):
         return None
-    return float(sorted(vals)[len(vals) // 2])
+    return None
+
+
+def others_from_samples(vals: Sequence[int]) -> float:
+    """Processes present in at least 3/4 of the samples: the lower quartile of the counts (module docstring)."""
+    return float(sorted(vals)[len(vals) // 4])
+
+
+def _running_now(min_samples: int = 7, max_samples: int = 25, gap_s: float = 0.02,
+                 read: Callable[[], int | None] = _procs_running,
+                 sleep: Callable[[float], None] = time.sleep) -> float | None:
+    """Other runnable processes, sampled until `min_samples` agree or `max_samples` are taken (`read`/`sleep`: tests)."""
+    vals: list[int] = []
+    for i in range(max_samples):
+        v = read()
+        if v is None:
+            return None
+        vals.append(v)
+        if len(vals) >= min_samples and min(vals) == max(vals):
+            break
+        if i + 1 < max_samples:
+            sleep(gap_s)
+    return others_from_samples(vals)
 
 
 def _load_1min() -> float | None:
