@@ -85,6 +85,67 @@ def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
     assert "Traceback" not in err
 
 
+def test_sigterm_exits_143_says_how_to_resume_and_resumes_to_the_same_state(tmp_path):
+    # what systemd, docker stop and job schedulers send: the Ctrl-C path, exit 143, nothing saved lost
+    import torch
+    from safetensors.torch import load_file
+    args = [*TOY, "--rounds", "12", "--seed", "3"]
+    ref = subprocess.run([MODFL, *args, "--out", str(tmp_path / "ref"), "--json"], capture_output=True, text=True,
+                         timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    ref_dir = Path(json.loads(ref.stdout)["run_dir"])
+    proc = subprocess.Popen([MODFL, *args, "--out", str(tmp_path / "term")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not list(tmp_path.glob("term/*/checkpoints/latest.json")):
+        time.sleep(0.01)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    run_dir = next((tmp_path / "term").iterdir())
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert lines[0].startswith("terminated;") and f"modfl train --resume {run_dir}" in err.replace("\n", "")
+    assert not (run_dir / "summary.json").exists(), "terminated before the end, so no summary"
+    done = json.loads((run_dir / "checkpoints" / "latest.json").read_text())["next_round"]
+    assert 1 <= done < 12
+    res = subprocess.run([MODFL, "train", "--resume", str(run_dir), "--json"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    a, b = load_file(str(ref_dir / "final.safetensors")), load_file(str(run_dir / "final.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), "resumed model differs"
+    assert (ref_dir / "ledger.csv").read_text() == (run_dir / "ledger.csv").read_text()
+    phases = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert len([p for p in phases if p["type"] == "phase"]) == 24
+
+
+def test_interrupt_during_a_checkpoint_waits_for_the_whole_checkpoint(tmp_path, monkeypatch):
+    # SIGTERM between the round files and latest.json: the checkpoint is finished, then the run stops
+    from modfl.core import federation as federation_mod
+    from modfl.core.interrupts import Terminated, received, signals_as_interrupts
+    from modfl.session import resolve_config, start_run
+    cfg = resolve_config({"model": "toy", "strategy": "fedavg", "rounds": 3, "clients": 2, "out": str(tmp_path),
+                          "eval_every": 0}, {"samples_per_client": 16}, None)
+    asm, run_dir = start_run(cfg)
+    real_save = federation_mod.save_tensors
+
+    def save_then_signal(path, tensors, meta):
+        real_save(path, tensors, meta)
+        os.kill(os.getpid(), signal.SIGTERM)    # delivered at once; held until the checkpoint is whole
+
+    monkeypatch.setattr(federation_mod, "save_tensors", save_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    with signals_as_interrupts():
+        with pytest.raises(Terminated):
+            asm.federation.run()
+        assert received() == signal.SIGTERM
+    info = json.loads(RunDir(run_dir).latest.read_text())
+    assert info["round"] == 0 and info["next_round"] == 1
+    assert (RunDir(run_dir).checkpoints / info["global"]).exists()
+    assert signal.getsignal(signal.SIGTERM) == before, "the previous SIGTERM handler is back"
+
+
 def test_exit_code_of_typer_exit_is_passed_on(capsys):
     code, out, err = main(capsys, "train", "--strategy", "nope", "--help")
     assert code == 2 and "unknown strategy 'nope'" in err
@@ -359,6 +420,25 @@ def test_auto_threads_use_the_free_cores():
     assert free_cores(cpus=2, running=5) == 1
     assert free_cores(cpus=16, running=3.4) == 13
     assert choose_threads(3) == 3
+
+
+def test_auto_threads_ignore_a_momentary_process():
+    # a short-lived process caught in 4 of 7 samples made the old median pick 1 thread on an idle 2-core box
+    from modfl.core.threads import _running_now, free_cores, others_from_samples
+    blip = [0, 1, 1, 0, 1, 1, 0]
+    assert sorted(blip)[len(blip) // 2] == 1          # the old rule: one other process
+    reads = iter(blip + [0] * 18)
+    others = _running_now(read=lambda: next(reads), sleep=lambda s: None)
+    assert others == 0.0 and free_cores(cpus=2, running=others) == 2
+    # a busy process runs in (nearly) every sample and still counts
+    assert others_from_samples([1] * 20 + [0] * 5) == 1.0
+    assert others_from_samples([2, 1, 2, 2, 2, 2, 2, 1]) == 2.0
+    # agreeing samples stop after 7 (start-up stays ~0.1 s); disagreeing ones go on to 25 (~0.5 s)
+    for seq, taken in (([1] * 30, 7), (blip + [0] * 30, 25)):
+        calls = []
+        it = iter(seq)
+        _running_now(read=lambda: calls.append(1) or next(it), sleep=lambda s: None)
+        assert len(calls) == taken
 
 
 def test_auto_threads_honour_an_explicit_omp_num_threads(monkeypatch):
