@@ -257,7 +257,10 @@ def _identity(config: dict) -> dict:
     return {"run": run, "model": config["model"], "strategy": config["strategy"], "task": config["task"]}
 
 
-def start_run(config: dict, hooks: Hooks | None = None) -> tuple[Assembled, Path]:
+def start_run(config: dict, hooks: Hooks | None = None, remote=None) -> tuple[Assembled, Path]:
+    """Check, make the run directory, assemble and write config/data; a refused start leaves no directory.
+    `remote(run_dir)` gives `Assembled`'s `remote` for clients that run elsewhere (Flower nodes), once the run
+    directory exists (their transport logs into it)."""
     run = config["run"]
     check_config(config)
     sspec_label = config["strategy"]["name"]
@@ -265,7 +268,7 @@ def start_run(config: dict, hooks: Hooks | None = None) -> tuple[Assembled, Path
     date = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     rd = RunDir.create(Path(run["out"]), name, date)
     try:
-        asm = Assembled(config, rd, hooks)
+        asm = Assembled(config, rd, hooks, remote=remote(rd) if remote is not None else None)
         asm.federation.check_first_phase()
     except BaseException:
         # nothing was trained: do not leave an empty run directory behind

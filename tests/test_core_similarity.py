@@ -227,18 +227,24 @@ def test_federation_measures_trainable_parameters_unless_asked(monkeypatch, buff
     assert len(full) == len(recs) == 2
     moved_buffers = False
     for ln, rec in zip(full, recs):
-        mods = rec["modules"]
-        only_params = {m: [k for k in ks if k in params] for m, ks in mods.items()}
-        want = reference_similarity(rec["updates"], rec["weights"], mods if buffers else only_params)
-        other = reference_similarity(rec["updates"], rec["weights"], only_params if buffers else mods)
-        for m in mods:
-            assert ln["similarity"][m] == pytest.approx(want[m], rel=1e-6, abs=1e-9)
-        # the toy encoder and context have BatchNorm: their running statistics moved, so the choice matters
-        moved_buffers |= any(abs(want[m] - other[m]) > 1e-3 for m in ("encoder", "context"))
+        moved_buffers |= _matches_reference(ln["similarity"], rec, params, buffers)
         # bytes still count every travelling tensor, buffers included
         assert ln["bytes_up"] == 3 * fed.ctx.model_bytes
     assert moved_buffers
     assert asm.strategy.similarity_buffers is buffers
+
+
+def _matches_reference(similarity, rec, params, buffers) -> bool:
+    """Assert a recorded aggregation's S_m equals the float64 reference over the keys the phase asked for (parameters
+    only, or with buffers); True when the other choice would have given a different S_m (the toy encoder and context
+    have BatchNorm statistics, so counting them matters)."""
+    mods = rec["modules"]
+    only_params = {m: [k for k in ks if k in params] for m, ks in mods.items()}
+    want = reference_similarity(rec["updates"], rec["weights"], mods if buffers else only_params)
+    other = reference_similarity(rec["updates"], rec["weights"], only_params if buffers else mods)
+    for m in mods:
+        assert similarity[m] == pytest.approx(want[m], rel=1e-6, abs=1e-9)
+    return any(abs(want[m] - other[m]) > 1e-3 for m in ("encoder", "context"))
 
 
 @pytest.mark.parametrize("buffers", [False, True])
@@ -266,14 +272,7 @@ def test_strategy_kit_driver_measures_what_the_federation_measures(monkeypatch, 
     assert len(recs) == 2
     moved_buffers = False
     for rec in recs:
-        mods = rec["modules"]
-        only_params = {m: [k for k in ks if k in params] for m, ks in mods.items()}
-        want = reference_similarity(rec["updates"], rec["weights"], mods if buffers else only_params)
-        other = reference_similarity(rec["updates"], rec["weights"], only_params if buffers else mods)
-        for m in mods:
-            assert rec["similarity"][m] == pytest.approx(want[m], rel=1e-6, abs=1e-9)
-        # the toy encoder and context have BatchNorm statistics, so counting them changes S_m
-        moved_buffers |= any(abs(want[m] - other[m]) > 1e-3 for m in ("encoder", "context"))
+        moved_buffers |= _matches_reference(rec["similarity"], rec, params, buffers)
     assert moved_buffers
 
 

@@ -69,16 +69,22 @@ def run_copy(toy_run, tmp_path):
     return RunDir(d)
 
 
+def _signal_after_first_checkpoint(args, out: Path, sig, poll_s: float = 0.05):
+    """Start `modfl ARGS --out OUT`, send `sig` once its first checkpoint exists; (process, stderr) after it exits."""
+    proc = subprocess.Popen([MODFL, *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not list(out.glob("*/checkpoints/latest.json")):
+        time.sleep(poll_s)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    return proc, err
+
+
 # -- 1. interrupts and exit codes ------------------------------------------------------------------------------------
 def test_ctrl_c_exits_130_and_says_how_to_resume(tmp_path):
-    proc = subprocess.Popen([MODFL, *TOY, "--rounds", "200", "--out", str(tmp_path)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None and not list(tmp_path.glob("*/checkpoints/latest.json")):
-        time.sleep(0.05)
-    assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    proc, err = _signal_after_first_checkpoint([*TOY, "--rounds", "200"], tmp_path, signal.SIGINT)
     assert proc.returncode == 130, err
     run_dir = next(tmp_path.iterdir())
     assert f"modfl train --resume {run_dir}" in err.replace("\n", "")
@@ -94,14 +100,7 @@ def test_sigterm_exits_143_says_how_to_resume_and_resumes_to_the_same_state(tmp_
                          timeout=300)
     assert ref.returncode == 0, ref.stderr
     ref_dir = Path(json.loads(ref.stdout)["run_dir"])
-    proc = subprocess.Popen([MODFL, *args, "--out", str(tmp_path / "term")], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None and not list(tmp_path.glob("term/*/checkpoints/latest.json")):
-        time.sleep(0.01)
-    assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    proc, err = _signal_after_first_checkpoint(args, tmp_path / "term", signal.SIGTERM, poll_s=0.01)
     assert proc.returncode == 143, err
     run_dir = next((tmp_path / "term").iterdir())
     lines = [ln for ln in err.splitlines() if ln.strip()]

@@ -8,9 +8,7 @@ checkpoints and run directory are modfl's; only the clients' messages go through
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
-import shutil
 from pathlib import Path
 
 from modfl.engines.flower import require_flower
@@ -26,27 +24,18 @@ from modfl.errors import UserError  # noqa: E402
 
 def run_deployed(grid, config: dict, *, wait_nodes_s: float = 600.0, reply_timeout_s: float | None = None) -> dict:
     """Run the federation `config` (resolved) with its clients on the Grid's nodes; returns the run's summary."""
-    from modfl.session import Assembled, finish_run
-    run = config["run"]
-    tr = FlowerTransport(grid, config, int(run["clients"]), wait_nodes_s=wait_nodes_s,
+    from modfl.session import finish_run, start_run
+    tr = FlowerTransport(grid, config, int(config["run"]["clients"]), wait_nodes_s=wait_nodes_s,
                          reply_timeout_s=reply_timeout_s)
-    name = run["name"] or f"{config['strategy']['name']}-{config['model']['name']}"
-    rd = RunDir.create(Path(run["out"]), name, _dt.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    tr.log_path = rd.path / LOG_FILE
-    try:
-        # the nodes' enrolled sample counts weigh (and cap) their updates; the server never reads client data
-        asm = Assembled(config, rd, remote=(lambda _state: tr, dict(tr.samples)))
-        asm.federation.check_first_phase()
-    except BaseException:
-        shutil.rmtree(rd.path, ignore_errors=True)
-        raise
-    rd.write_config(config)
-    desc = asm.task.describe()
-    if desc:
-        rd.write_json(rd.data, desc)
-    asm.federation.run()
-    return finish_run(asm, rd.path)
 
+    def remote(rd: RunDir):
+        tr.log_path = rd.path / LOG_FILE
+        # the nodes' enrolled sample counts weigh (and cap) their updates; the server never reads client data
+        return (lambda _state: tr, dict(tr.samples))
+
+    asm, run_dir = start_run(config, remote=remote)
+    asm.federation.run()
+    return finish_run(asm, run_dir)
 
 app = ServerApp()
 
