@@ -59,6 +59,9 @@ def test_numerics_match_float64_on_mixed_shapes():
     g = torch.Generator().manual_seed(3)
     shapes = [(3,), (64,), (1023,), (1024,), (5000,), (16 * 1024,), (16 * 1024 + 7,), (300, 700), (2, 3, 4, 5)]
     ts = [torch.randn(s, generator=g) + 0.4 for s in shapes] + [torch.randn(4096, generator=g).half()]
+    # the row path off the fast float32 one: float64, half precision, and a non-contiguous (transposed) tensor
+    ts += [torch.randn(40_000, generator=g).double(), torch.randn(40_000, generator=g).half(),
+           torch.randn(300, 700, generator=g).t()]
     got = sq_norms64(ts)
     for t, v in zip(ts, got):
         x = t.double().numpy().ravel()
@@ -68,6 +71,9 @@ def test_numerics_match_float64_on_mixed_shapes():
     assert dot64(a, b) == pytest.approx(want, rel=1e-7)
     # the norm pass is also the finiteness check
     assert not math.isfinite(sq_norms64([torch.tensor([1.0, float("nan")])])[0])
+    row_nan = torch.zeros(100_000)
+    row_nan[77_777] = float("nan")
+    assert not math.isfinite(sq_norms64([row_nan])[0])
     f32max = float(torch.finfo(torch.float32).max)
     for n in (20, 20_000, 200_000):                  # float64 path and row path: squares beyond float32 show
         assert not sq_norms64([torch.full((n,), 1e20)])[0] <= f32max

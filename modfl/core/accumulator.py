@@ -102,7 +102,6 @@ class UpdateAccumulator:
         self._sim_keys = {k for ks in self.sim_modules.values() for k in ks}
         self._shape = {k: tuple(template[k].shape) for k in self.keys}
         self._dtype = {k: template[k].dtype for k in self.keys}
-        self._acc = {k: torch.zeros(self._shape[k], dtype=acc_dtype) for k in self.keys}
         # Small keys (those `SqNorms` reduces whole: models have hundreds of them, biases, norms, small convs) live in
         # one flat A and one flat U, ordered by module and, within a module, S_m's keys first, so that each module's
         # share is one slice. The norm pass already gathers an update's small tensors into one vector; folding that

@@ -7,6 +7,12 @@ first (`vector_norm(t, dtype=torch.float64)`) materialises a double copy and is 
 as rows of ROW elements: each row is reduced in float32 (short sums, so each is accurate to ~1e-7 and the row errors
 are independent), and the row results are summed in float64; elements that do not fill a row are summed in float64
 directly. The per-element reads are the same single pass a float32 norm makes.
+
+The row reductions are one batched matrix product, `bmm` of (rows, 1, ROW) by (rows, ROW, 1): a BLAS dot per row, no
+temporary, and as fast as a single float32 `torch.dot` over the whole tensor (a row-wise `vector_norm` was 9 % slower,
+a chunked multiply-and-sum 1.4x; docs/BENCHMARKS.md, issue 11). The second operand must be the transpose of a
+(rows, 1, ROW) view, not a (rows, ROW, 1) view: the two have the same elements, but the latter's strides send BLAS
+down a path 5x slower (measured).
 """
 
 from __future__ import annotations
@@ -21,8 +27,6 @@ from torch._utils import _flatten_dense_tensors
 ROW = 2048
 #: tensors with fewer rows than this are reduced in float64 outright (a few rows would not average the rounding out)
 ROWS_MIN = 16
-#: slice length for the products of a dot (cache-sized: 256 KiB of float32)
-CHUNK = 1 << 16
 
 
 def reduced_whole(numel: int) -> bool:
@@ -60,19 +64,29 @@ class SqNorms:
                     self.tails.append((i, m))
             else:
                 self.small.append(i)
-        self._row_counts = torch.tensor([m // ROW for _, m in self.big], dtype=torch.long)
         self._rest_owner = self.small + [i for i, _ in self.tails]
-        counts = np.array([numels[i] for i in self.small] + [numels[i] - m for i, m in self.tails], dtype=np.int64)
+        rows = [m // ROW for _, m in self.big]
+        rest = [numels[i] for i in self.small] + [numels[i] - m for i, m in self.tails]
         #: elements of the gathered small tensors (the head of the gather; the big tensors' leftovers follow)
-        self.small_numel = int(counts[:len(self.small)].sum())
-        # numpy's reduceat gives a zero-length segment the next element rather than 0 (and refuses an offset at the
-        # end), so only the non-empty segments are reduced; the empty ones keep their 0
+        self.small_numel = sum(rest[:len(self.small)])
+        # One float64 buffer holds, in this order, the big tensors' row results and the squares of the gathered rest,
+        # and one numpy `reduceat` sums every tensor's segment of it: a call costs a fixed handful of kernel calls
+        # plus one per big tensor. numpy's reduceat gives a zero-length segment the next element rather than 0 (and
+        # refuses an offset at the end), so only the non-empty segments are reduced; the empty ones keep their 0.
+        # The buffer is the plan's own: a fresh one per call (a few MB on a model of hundreds of small tensors) came
+        # from the kernel each time and its page faults cost as much as the squares (measured).
+        counts = np.array(rows + rest, dtype=np.int64)
+        owners = [i for i, _ in self.big] + self._rest_owner
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        self._nonempty = np.flatnonzero(counts > 0)
-        self._starts = starts[self._nonempty]
-        # the float64 squares go to one buffer per plan: a fresh one per call (a few MB on a model of hundreds of small
-        # tensors) came from the kernel each time and its page faults cost as much as the squares (measured)
-        self._sq = torch.empty(int(counts.sum()), dtype=torch.float64)
+        nonempty = np.flatnonzero(counts > 0)
+        self._starts = starts[nonempty]
+        self._owners = [owners[j] for j in nonempty.tolist()]
+        self._n_rows = sum(rows)
+        self._row_start = [int(starts[j]) for j in range(len(rows))]
+        self._buf = torch.empty(int(counts.sum()), dtype=torch.float64)
+        self._rows32 = torch.empty(self._n_rows, dtype=torch.float32)     # the float32 row dots, before the cast
+        self._row_out = [self._rows32[s:s + r].view(-1, 1, 1) for s, r in zip(self._row_start, rows)]
+        self._big_pos = {i: j for j, (i, _) in enumerate(self.big)}
 
     def __call__(self, tensors: Sequence[torch.Tensor]) -> list[float]:
         return self.with_small(tensors)[0]
@@ -85,30 +99,36 @@ class SqNorms:
             raise ValueError(f"SqNorms: planned for {self.n} tensors, got {len(tensors)}")
         out = [0.0] * self.n
         small = None
+        buf = self._buf
         if self.big:
-            rows = []
-            for i, m in self.big:
+            rows32, other = self._rows32, []
+            for (i, m), out_rows in zip(self.big, self._row_out):
+                t = tensors[i]
+                if t.dtype == torch.float32 and t.is_contiguous():
+                    # the rows as a (rows, 1, ROW) view straight off the storage: one call instead of three (a
+                    # reshape, a slice, a view), which on hundreds of tensors per update is measurable
+                    a = t.as_strided((m // ROW, 1, ROW), (ROW, ROW, 1))
+                    torch.bmm(a, a.transpose(1, 2), out=out_rows)
+                else:
+                    other.append((i, m))
+            buf[:self._n_rows].copy_(rows32)
+            for i, m in other:      # float64 as it is; half precision in float32 (it would round at every step)
                 f = tensors[i].reshape(-1)
-                if f.dtype not in (torch.float32, torch.float64):
-                    f = f.float()      # half-precision rows would round at every step and overflow early
-                rows.append(torch.linalg.vector_norm(f[:m].view(-1, ROW), dim=1))
-            sq = torch.cat(rows).double().square_()
-            sums = [float(sq.sum())] if len(self.big) == 1 else \
-                torch.segment_reduce(sq, "sum", lengths=self._row_counts).tolist()
-            for (i, _), v in zip(self.big, sums):
-                out[i] = v
+                f = f if f.dtype == torch.float64 else f.float()
+                s = self._row_start[self._big_pos[i]]
+                buf[s:s + m // ROW].copy_(row_dots(f, f, m))
         if self._rest_owner:
             flat = _flatten_dense_tensors([tensors[i] for i in self.small] +
                                           [tensors[i].reshape(-1)[m:] for i, m in self.tails])
             # squared in the plan's own float64 buffer, never in place: the gather of a lone tensor is that tensor
-            sq = self._sq
+            sq = buf[self._n_rows:]
             sq.copy_(flat)
             sq.square_()
-            sums = np.add.reduceat(sq.numpy(), self._starts).tolist() if len(self._starts) else []
-            for j, v in zip(self._nonempty.tolist(), sums):
-                out[self._rest_owner[j]] += v
             if self.small:
                 small = flat[:self.small_numel]
+        if len(self._starts):
+            for owner, v in zip(self._owners, np.add.reduceat(buf.numpy(), self._starts).tolist()):
+                out[owner] += v
         return out, small
 
 
@@ -117,29 +137,27 @@ def sq_norms64(tensors: Sequence[torch.Tensor]) -> list[float]:
     return SqNorms([t.numel() for t in tensors])(tensors)
 
 
-def dot64(a: torch.Tensor, b: torch.Tensor) -> float:
-    """a . b over the flat tensors, accurate to ~1e-8 relative (float32 products, float64 sums of short partials).
+def row_dots(x: torch.Tensor, y: torch.Tensor, m: int) -> torch.Tensor:
+    """The float32 dot products of the first m elements (m a multiple of ROW) of flat x and y, row by row (m // ROW)."""
+    a = x[:m].view(-1, 1, ROW)
+    b = a if y is x else y[:m].view(-1, 1, ROW)
+    return torch.bmm(a, b.transpose(1, 2)).view(-1)
 
-    The products go through one reusable cache-sized buffer, so no model-sized temporary is allocated.
-    """
+
+def dot64(a: torch.Tensor, b: torch.Tensor) -> float:
+    """a . b over the flat tensors, accurate to ~1e-8 relative (float32 row dots, float64 sums of the rows; the
+    leftover of the last row in float64)."""
     x, y = a.reshape(-1), b.reshape(-1)
     n = x.numel()
     if n != y.numel():
         raise ValueError(f"dot64: sizes differ ({n} vs {y.numel()})")
     if x.dtype != torch.float32 or y.dtype != torch.float32:
         return float(torch.dot(x.double(), y.double()))
-    tmp = torch.empty(min(n, CHUNK), dtype=torch.float32)
-    partials = []
-    for i in range(0, n, CHUNK):
-        j = min(n, i + CHUNK)
-        t = tmp[:j - i]
-        torch.mul(x[i:j], y[i:j], out=t)
-        full = (j - i) - (j - i) % ROW
-        if full:
-            partials.append(t[:full].view(-1, ROW).sum(1).double())
-        if full < j - i:
-            partials.append(t[full:].double())
-    return float(torch.cat(partials).sum()) if partials else 0.0
+    m = n - n % ROW
+    total = float(row_dots(x, y, m).double().sum()) if m else 0.0
+    if m < n:
+        total += float(torch.dot(x[m:].double(), y[m:].double()))
+    return total
 
 
 def dot_sum64(xs: Sequence[torch.Tensor], ys: Sequence[torch.Tensor]) -> float:
