@@ -271,3 +271,43 @@ def test_paper_suite_one_round_smoke(tmp_path, ci_root):
     assert a2.bytes_total == 2 * n * R * (w + m) + n * w       # C = 2nR(|w| + |w[M~]|) + n|w|
     assert t1.evals and a2.evals and t1.finished and a2.finished
     assert sorted(p.name for p in (out / "t1").iterdir()) == ["seed0", "seed0.log", "seed0.toml"]
+
+
+def test_sigterm_reaches_the_runs_and_the_suite_resumes(tmp_path):
+    """A supervisor's SIGTERM to `modfl experiment` only (not its process group): the running `modfl train` child is
+    terminated at once (it checkpoints and exits 143 rather than after the runner's 60 s wait), the suite exits 143
+    with one line saying how to continue, and the same command finishes the run from its last round."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    suite = write(tmp_path / "toy.toml", 'seeds = [0]\nmethods = ["t1"]\n[run]\nclients = 2\nrounds = 60\n'
+                                         'eval_every = 0\n[model]\nname = "toy"\n')
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "modfl.cli", "experiment", str(suite), "--out", str(out)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)       # as under a supervisor: no terminal group to share a Ctrl-C
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not list(out.glob("t1/*/*/checkpoints/latest.json")):
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    t0 = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert time.time() - t0 < 30, "the child was not passed the SIGTERM: the runner waited for it"
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and "terminated; rerun the same command" in err.replace("\n", " "), err
+    log = (out / "t1" / "seed0.log").read_text()
+    assert "terminated;" in log, log[-2000:]                # the child took its own SIGTERM path
+    staged = next(out.glob("t1/.staging-seed0/*/checkpoints/latest.json"))
+    stopped_at = json.loads(staged.read_text())["next_round"]
+    assert 1 <= stopped_at < 60, stopped_at
+    # the same command: the staged run resumes from its checkpoint and finishes
+    r = _cli(["experiment", str(suite), "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    d = out / "t1" / "seed0"
+    assert json.loads((d / "summary.json").read_text())["rounds_completed"] == 60
+    rounds = [json.loads(x)["round"] for x in (d / "metrics.jsonl").read_text().splitlines()
+              if json.loads(x)["type"] == "phase"]
+    assert rounds == list(range(60)), rounds              # t1: one phase a round, none repeated or lost
