@@ -468,7 +468,11 @@ def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, mem
             ok(fed.client(name))
     # after the last round the server asks for every client's own model (iso's evaluation) and waits for them
     assert "round 1 evaluation: waiting for c0, c1" in ok(fed.serve())
+    row = next(ln for ln in fed.status().splitlines() if "evaluate" in ln)     # status lists the request too
+    assert "│ 1 " in row and "open" in row and row.count("waiting") == 2, row
     assert "sent its model for evaluation (r0001)" in ok(fed.client("c0"))
+    row = next(ln for ln in fed.status().splitlines() if "evaluate" in ln)
+    assert "model sent" in row and row.count("waiting") == 1, row
     # the model lost by the sync is sent again, byte-identical; one that is there is not rewritten
     model0 = fed.layout.model_path("c0", 1)
     first = model0.read_bytes()
@@ -479,6 +483,8 @@ def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, mem
     assert "round 1 evaluation: waiting for c1" in ok(fed.serve())
     ok(fed.client("c1"))
     assert "federation finished: 2 rounds, 0.0000 GB" in ok(fed.serve())
+    row = next(ln for ln in fed.status().splitlines() if "evaluate" in ln)
+    assert "complete" in row and row.count("model received") == 2, row
     ref = memory_run("iso")
     assert_same_run(fed.run, ref)
     assert_same_model(fed.run / "final_clients.safetensors", ref / "final_clients.safetensors")

@@ -184,10 +184,13 @@ def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
     Read with `peek` (structure only, no signature check): the table informs the operator, the server itself never
     trusts it. A phase's state comes from its broadcast (closed) and the server's closure record (closed at the deadline);
     a client's cell from its outbox and the broadcast's participants."""
-    from modfl.transports.filedrop.client import _events
+    from modfl.transports.filedrop.client import _EVAL, _client_events
     from modfl.transports.filedrop.message import Incomplete, Rejected, peek
     rows = []
-    for r, p in _events(layout)[-limit:]:
+    for r, p in _client_events(layout)[-limit:]:
+        if p == _EVAL:
+            rows.append(_evaluation_row(home, layout, st, r))
+            continue
         try:
             wmeta = peek(layout.work_path(r, p))
             asked = set(json.loads(wmeta["body"]).get("clients", []))
@@ -215,6 +218,32 @@ def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
     return rows
 
 
+def _evaluation_row(home: Path, layout, st, r: int) -> tuple:
+    """The row of round r's evaluation request (iso: the server asks every robot for its own model).
+
+    Complete once the server has gone past it: it evaluates a round before checkpointing it, except the last round's
+    closing evaluation, which comes after that checkpoint and before the summary."""
+    from modfl.core.rundir import load_toml
+    from modfl.transports.filedrop.message import Incomplete, Rejected, peek
+    try:
+        asked = set(json.loads(peek(layout.evaluate_path(r))["body"]).get("clients", []))
+    except (Incomplete, Rejected, ValueError, KeyError):
+        asked = set(st.clients)
+    latest = Path(home) / "run" / "checkpoints" / "latest.json"
+    done = json.loads(latest.read_text())["next_round"] if latest.exists() else 0
+    last = int(load_toml(Path(home) / "config.toml")["run"]["rounds"]) - 1
+    complete = (Path(home) / "run" / "summary.json").exists() or done > r + 1 or (done == r + 1 and r != last)
+    cells = {}
+    for cid in sorted(st.clients):
+        if cid not in asked:
+            cells[cid] = "-"
+        elif complete:
+            cells[cid] = "model received"
+        else:
+            cells[cid] = "model sent" if layout.model_path(cid, r).exists() else "[yellow]waiting[/]"
+    return (r, "eval", "evaluate", "complete" if complete else "open", cells)
+
+
 @app.command()
 def status(home: Path = typer.Argument(..., help="server home")) -> None:
     """Round and phase in progress, who submitted, who is late, and what was quarantined and why."""
@@ -233,7 +262,7 @@ def status(home: Path = typer.Argument(..., help="server home")) -> None:
               + f"; drop {layout.root}")
     rows = _phase_rows(Path(home), layout, st)
     if rows:
-        t = Table(title="phases (latest last)")
+        t = Table(title="phases and evaluation requests (latest last)")
         for c in ("round", "phase", "name", "state", *sorted(st.clients)):
             t.add_column(c)
         for r, p, name, state, cells in rows:
