@@ -62,6 +62,8 @@ def test_numerics_match_float64_on_mixed_shapes():
     # the row path off the fast float32 one: float64, half precision, and a non-contiguous (transposed) tensor
     ts += [torch.randn(40_000, generator=g).double(), torch.randn(40_000, generator=g).half(),
            torch.randn(300, 700, generator=g).t()]
+    # a contiguous view at an offset into a larger storage (as an unflattened state dict holds them)
+    ts += [torch.randn(150_001, generator=g)[70_001:].view(400, 200)]
     got = sq_norms64(ts)
     for t, v in zip(ts, got):
         x = t.double().numpy().ravel()
