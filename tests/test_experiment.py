@@ -204,6 +204,7 @@ def _cli(args, cwd=ROOT):
                           text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_toy_suite_end_to_end_skip_resume_extend(tmp_path):
     """Real `modfl train` subprocesses: train, skip when finished, resume a crashed run, extend to more rounds."""
     suite = write(tmp_path / "toy.toml", 'seeds = [0]\nmethods = ["a2"]\n[run]\nclients = 2\nrounds = 2\n'
@@ -273,6 +274,7 @@ def test_paper_suite_one_round_smoke(tmp_path, ci_root):
     assert sorted(p.name for p in (out / "t1").iterdir()) == ["seed0", "seed0.log", "seed0.toml"]
 
 
+@pytest.mark.slow
 def test_sigterm_reaches_the_runs_and_the_suite_resumes(tmp_path):
     """A supervisor's SIGTERM to `modfl experiment` only (not its process group): the running `modfl train` child is
     terminated at once (it checkpoints and exits 143 rather than after the runner's 60 s wait), the suite exits 143
