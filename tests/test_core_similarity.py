@@ -87,7 +87,7 @@ def test_rejects_values_whose_squares_overflow_float32():
         acc.add(0, 1, {"w": torch.full((8,), 1e20)})   # squares 1e40 overflow float32 (small tensor, float64 path)
     big = UpdateAccumulator({"m": ["w"]}, {"w": torch.zeros(100_000)})
     with pytest.raises(UpdateRejected, match="too large"):
-        big.add(0, 1, {"w": torch.full((100_000,), 1e20)})   # row path: the float32 row norms overflow
+        big.add(0, 1, {"w": torch.full((100_000,), 1e20)})   # row path: the float32 row sums of squares overflow
 
 
 def test_similarity_agrees_to_1e_7_on_3m_element_modules():

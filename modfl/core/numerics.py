@@ -43,7 +43,8 @@ class SqNorms:
     vector and summed there per tensor (they are small, so the float64 work is cheap, and four kernel calls serve all
     of them; a float32 norm would keep its own ~2e-7 rounding there). The plan is made once per shape list, so a call
     costs a few Python operations per tensor. A plan owns a work buffer: one plan per caller, not shared across threads.
-    A NaN/Inf anywhere gives a non-finite result; so do float32 values whose squares overflow (a row norm is inf then).
+    A NaN/Inf anywhere gives a non-finite result; so do float32 values whose squares overflow (a row's float32 sum of
+    squares is inf then).
 
     The gather is one C++ call (`_flatten_dense_tensors`: view and concatenate) and the per-tensor sums one numpy
     `reduceat`, because on a state dict of ~200 small tensors one torch call per tensor (a reshape, a norm) costs more
