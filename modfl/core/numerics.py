@@ -87,7 +87,6 @@ class SqNorms:
         self._buf = torch.empty(int(counts.sum()), dtype=torch.float64)
         self._rows32 = torch.empty(self._n_rows, dtype=torch.float32)     # the float32 row dots, before the cast
         self._row_out = [self._rows32[s:s + r].view(-1, 1, 1) for s, r in zip(self._row_start, rows)]
-        self._big_pos = {i: j for j, (i, _) in enumerate(self.big)}
 
     def __call__(self, tensors: Sequence[torch.Tensor]) -> list[float]:
         return self.with_small(tensors)[0]
@@ -103,7 +102,7 @@ class SqNorms:
         buf = self._buf
         if self.big:
             rows32, other = self._rows32, []
-            for (i, m), out_rows in zip(self.big, self._row_out):
+            for (i, m), s, out_rows in zip(self.big, self._row_start, self._row_out):
                 t = tensors[i]
                 if t.dtype == torch.float32 and t.is_contiguous():
                     # the rows as a (rows, 1, ROW) view straight off the storage: one call instead of three (a
@@ -111,12 +110,11 @@ class SqNorms:
                     a = t.as_strided((m // ROW, 1, ROW), (ROW, ROW, 1))
                     torch.bmm(a, a.transpose(1, 2), out=out_rows)
                 else:
-                    other.append((i, m))
+                    other.append((i, m, s))
             buf[:self._n_rows].copy_(rows32)
-            for i, m in other:      # float64 as it is; half precision in float32 (it would round at every step)
+            for i, m, s in other:      # float64 as it is; half precision in float32 (it would round at every step)
                 f = tensors[i].reshape(-1)
                 f = f if f.dtype == torch.float64 else f.float()
-                s = self._row_start[self._big_pos[i]]
                 buf[s:s + m // ROW].copy_(row_dots(f, f, m))
         if self._rest_owner:
             flat = _flatten_dense_tensors([tensors[i] for i in self.small] +
