@@ -178,7 +178,7 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
                   (f"; waiting for {report['waiting']}" if report["waiting"] else ""))
 
 
-def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
+def _phase_rows(home: Path, layout, st, done: int, rounds: int, finished: bool, limit: int = 6) -> list[tuple]:
     """(round, phase, name, state, {client: cell}) of the last `limit` published phases, oldest first.
 
     Read with `peek` (structure only, no signature check): the table informs the operator, the server itself never
@@ -189,7 +189,7 @@ def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
     rows = []
     for r, p in _client_events(layout)[-limit:]:
         if p == _EVAL:
-            rows.append(_evaluation_row(home, layout, st, r))
+            rows.append(_evaluation_row(layout, st, r, done, rounds, finished))
             continue
         try:
             wmeta = peek(layout.work_path(r, p))
@@ -218,21 +218,18 @@ def _phase_rows(home: Path, layout, st, limit: int = 6) -> list[tuple]:
     return rows
 
 
-def _evaluation_row(home: Path, layout, st, r: int) -> tuple:
+def _evaluation_row(layout, st, r: int, done: int, rounds: int, finished: bool) -> tuple:
     """The row of round r's evaluation request (iso: the server asks every robot for its own model).
 
-    Complete once the server has gone past it: it evaluates a round before checkpointing it, except the last round's
-    closing evaluation, which comes after that checkpoint and before the summary."""
-    from modfl.core.rundir import load_toml
+    Complete once the server has gone past it (`done` rounds checkpointed, `finished` = the run's summary exists): it
+    evaluates a round before checkpointing it, except the last round's closing evaluation, which comes after that
+    checkpoint and before the summary."""
     from modfl.transports.filedrop.message import Incomplete, Rejected, peek
     try:
         asked = set(json.loads(peek(layout.evaluate_path(r))["body"]).get("clients", []))
     except (Incomplete, Rejected, ValueError, KeyError):
         asked = set(st.clients)
-    latest = Path(home) / "run" / "checkpoints" / "latest.json"
-    done = json.loads(latest.read_text())["next_round"] if latest.exists() else 0
-    last = int(load_toml(Path(home) / "config.toml")["run"]["rounds"]) - 1
-    complete = (Path(home) / "run" / "summary.json").exists() or done > r + 1 or (done == r + 1 and r != last)
+    complete = finished or done > r + 1 or (done == r + 1 and r != rounds - 1)
     cells = {}
     for cid in sorted(st.clients):
         if cid not in asked:
@@ -260,7 +257,7 @@ def status(home: Path = typer.Argument(..., help="server home")) -> None:
     finished = (Path(home) / "run" / "summary.json").exists()
     out.print(f"federation {st.federation}: {done} of {rounds} round(s) complete" + (", finished" if finished else "")
               + f"; drop {layout.root}")
-    rows = _phase_rows(Path(home), layout, st)
+    rows = _phase_rows(Path(home), layout, st, done, int(rounds), finished)
     if rows:
         t = Table(title="phases and evaluation requests (latest last)")
         for c in ("round", "phase", "name", "state", *sorted(st.clients)):
