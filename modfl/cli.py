@@ -49,7 +49,8 @@ def _parse_extra(args: list[str]) -> dict[str, Any]:
 
 def _plugin_help(strategy: str | None, model: str | None) -> None:
     from modfl.core import plugins
-    from modfl.session import DEFAULT_MODEL, DEFAULT_STRATEGY, plugin_params
+    from modfl.core.runparams import DEFAULT_MODEL, DEFAULT_STRATEGY
+    from modfl.session import plugin_params
     s, m = strategy or DEFAULT_STRATEGY, model or DEFAULT_MODEL
     try:
         groups = plugin_params(s, m)
@@ -173,6 +174,7 @@ def models(
     """The partition table of a model: index, module, parameters, buffers, bytes (what --modules refers to)."""
     from modfl.core import plugins
     from modfl.core.partition import parameter_keys
+    from modfl.core.runparams import check_preset
     if name is None:
         t = Table(title="models")
         for c in ("name", "task", "presets", "description"):
@@ -186,9 +188,7 @@ def models(
         out.print(t)
         return
     spec = plugins.load("models", name)
-    preset = preset or spec.default_preset
-    if preset not in spec.presets:
-        raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
+    preset = check_preset(spec, preset)
     model = spec.factory(preset)
     part = model.partition()
     rows = part.sizes(model.state_dict(), parameter_keys(model))

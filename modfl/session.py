@@ -26,41 +26,14 @@ from modfl.core import plugins
 from modfl.core.federation import Federation, Hooks
 from modfl.core.checks import check_device, check_writable_dir
 from modfl.core.params import Param, resolve_params
+from modfl.core.runparams import (DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAMS,  # noqa: F401
+                                  check_preset)
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
 from modfl.core.threads import apply_threads, choose_threads
 from modfl.core.transport import ClientNode
 from modfl.errors import ConfigError, UserError
 
-DEFAULT_MODEL = "economicgrasp"
-DEFAULT_STRATEGY = "adaptive"
-
-# Limits that turn an absurd count into a one-line refusal instead of a hang or the kernel's OOM killer: every client
-# holds a model state in memory and a ledger row per module and phase, so memory is O(clients); 10,000 is far beyond
-# the paper's 20 and any in-process federation this machine class can hold.
-MAX_CLIENTS = 10_000
-MAX_ROUNDS = 1_000_000
-MAX_BUDGET_GB = 1e9          # an exabyte: anything above is "no budget", and 1e300 GB would overflow the byte count
-
-RUN_PARAMS: tuple[Param, ...] = (
-    Param("name", str, "", "run name (default: <method>-<model>)"),
-    Param("seed", int, 0, "run seed (model init, client sampling order, local shuffles)", min=0),
-    Param("rounds", int, 10, "communication rounds R", min=0, max=MAX_ROUNDS),
-    Param("clients", int, 20, "number of clients n", min=1, max=MAX_CLIENTS),
-    Param("local_epochs", int, 1, "local epochs per phase (tau; two-phase: tau1 = tau2 unless set)", min=1),
-    Param("eval_every", int, 1, "evaluate every k rounds (0: only at the end)", min=0),
-    Param("budget_gb", float, None, "stop before the communication budget (GB = 1e9 bytes) would be exceeded",
-          min=0.0, max=MAX_BUDGET_GB, nullable=True),
-    Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1)"),
-    Param("out", str, "runs", "directory that holds run directories"),
-    Param("lr", float, 1e-3, "Adam learning rate (the paper's fixed 0.001)", min=0.0),
-    Param("transport", str, "memory", "client transport plugin (memory, or an installed one; see modfl plugins)"),
-    Param("threads", int, 0, "CPU threads for training and evaluation (0: auto, the cores free when the run starts)",
-          min=0, max=1024),
-)
-# the transport cannot change the trajectory (replies are accumulated in client-id order whatever their arrival
-# order), so a run may be resumed on another one
-RESUME_MUTABLE = {"rounds", "eval_every", "budget_gb", "device", "transport", "threads"}
 
 
 def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
@@ -96,9 +69,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     task_name = base["task"].get("name", mspec.task)
     if task_name != mspec.task:
         raise ConfigError(f"{where_file}: model {model_name} serves task {mspec.task!r}, not {task_name!r}")
-    preset = flags.get("preset") or base["model"].get("preset") or mspec.default_preset
-    if preset not in mspec.presets:
-        raise ConfigError(f"unknown preset {preset!r} for model {model_name}; known presets: {', '.join(mspec.presets)}")
+    preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
 
     run_given = {**tspec.run_defaults, **base["run"]}
     for k in [p.name for p in RUN_PARAMS]:

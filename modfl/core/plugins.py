@@ -244,14 +244,13 @@ def build_model(model_config: dict):
     """(spec, model) from a run config's [model] table (name, preset, knobs): the one way a run's model is rebuilt,
     by training, resume, `modfl eval` and inference alike. Knobs are validated against the spec's parameters."""
     from modfl.core.params import resolve_params
+    from modfl.core.runparams import check_preset
     from modfl.errors import ConfigError
     name = model_config.get("name")
     if not name:
         raise ConfigError("the [model] table has no name; give the model plugin (see modfl models)")
     spec = load("models", str(name))
-    preset = model_config.get("preset") or spec.default_preset
-    if preset not in spec.presets:
-        raise ConfigError(f"unknown preset {preset!r} for model {name}; known presets: {', '.join(spec.presets)}")
+    preset = check_preset(spec, model_config.get("preset"))
     knobs = {k: v for k, v in model_config.items() if k not in ("name", "preset")}
     knobs = resolve_params(spec.params, knobs, f"model {name}")
     return spec, spec.factory(preset, **knobs)

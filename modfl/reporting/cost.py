@@ -12,6 +12,7 @@ from typing import Sequence
 from modfl.core import plugins
 from modfl.core.params import resolve_params
 from modfl.core.plan import build_context
+from modfl.core.runparams import DEFAULT_MODEL, check_preset
 from modfl.errors import ConfigError, UserError
 
 PAPER_METHODS = ("iso", "t1", "t2", "fedlama", "m1", "m14", "m35", "m45", "m135", "m235", "m245", "m2345", "a3", "a2")
@@ -35,11 +36,8 @@ def method_strategy(method: str):
 
 
 def context_for(model_name: str | None, preset: str | None, clients: int, rounds: int, seed: int = 0):
-    from modfl.session import DEFAULT_MODEL
     mspec = plugins.load("models", model_name or DEFAULT_MODEL)
-    preset = preset or mspec.default_preset
-    if preset not in mspec.presets:
-        raise ConfigError(f"unknown preset {preset!r}; known presets: {', '.join(mspec.presets)}")
+    preset = check_preset(mspec, preset)
     if clients < 1 or rounds < 0:
         raise ConfigError("--clients must be >= 1 and --rounds >= 0")
     model = mspec.factory(preset)

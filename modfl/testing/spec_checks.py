@@ -43,7 +43,7 @@ def check_spec(spec: Any) -> None:
 
 
 def _check_params(params, f: Findings) -> None:
-    from modfl.session import RUN_PARAMS
+    from modfl.core.runparams import RUN_PARAMS
     run_names = {p.name for p in RUN_PARAMS} | {"name", "preset", "model", "strategy", "config", "resume"}
     if not isinstance(params, tuple):
         f.add(f"params must be a tuple of Param, not {type(params).__name__}")

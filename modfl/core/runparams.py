@@ -1,0 +1,57 @@
+"""The run's own parameters (`[run]` in a config), declared once: `modfl train`'s and `modfl drop init`'s flags,
+the config-file keys, their validation and the resume rule all come from `RUN_PARAMS` (docs/architecture.md,
+"How a run is assembled").
+
+Also the run's defaults (model, strategy) and the one preset check, so no layer above keeps a copy.
+"""
+
+from __future__ import annotations
+
+from modfl.core.params import Param
+from modfl.errors import ConfigError
+
+DEFAULT_MODEL = "economicgrasp"
+DEFAULT_STRATEGY = "adaptive"
+DEFAULT_TRANSPORT = "memory"
+
+# Limits that turn an absurd count into a one-line refusal instead of a hang or the kernel's OOM killer: every client
+# holds a model state in memory and a ledger row per module and phase, so memory is O(clients); 10,000 is far beyond
+# the paper's 20 and any in-process federation this machine class can hold.
+MAX_CLIENTS = 10_000
+MAX_ROUNDS = 1_000_000
+MAX_BUDGET_GB = 1e9          # an exabyte: anything above is "no budget", and 1e300 GB would overflow the byte count
+
+RUN_PARAMS: tuple[Param, ...] = (
+    Param("name", str, "", "run name (default: <method>-<model>)"),
+    Param("seed", int, 0, "run seed (model init, client sampling order, local shuffles)", min=0),
+    Param("rounds", int, 10, "communication rounds R", min=0, max=MAX_ROUNDS),
+    Param("clients", int, 20, "number of clients n", min=1, max=MAX_CLIENTS),
+    Param("local_epochs", int, 1, "local epochs per phase (tau; two-phase: tau1 = tau2 unless set)", min=1),
+    Param("eval_every", int, 1, "evaluate every k rounds (0: only at the end)", min=0),
+    Param("budget_gb", float, None, "stop before the communication budget (GB = 1e9 bytes) would be exceeded",
+          min=0.0, max=MAX_BUDGET_GB, nullable=True),
+    Param("device", str, "cpu", "torch device (cpu, cuda, cuda:1)"),
+    Param("out", str, "runs", "directory that holds run directories"),
+    Param("lr", float, 1e-3, "Adam learning rate (the paper's fixed 0.001)", min=0.0),
+    Param("transport", str, DEFAULT_TRANSPORT, "client transport plugin (memory, or an installed one; see modfl "
+          "plugins)"),
+    Param("threads", int, 0, "CPU threads for training and evaluation (0: auto, the cores free when the run starts)",
+          min=0, max=1024),
+)
+RUN_PARAM = {p.name: p for p in RUN_PARAMS}
+
+# [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id
+# order whatever their arrival order), so a run may be resumed on another one; device and threads change float
+# reduction order at most, and a resumed auto-thread run reuses its recorded count.
+RESUME_MUTABLE = frozenset({"rounds", "eval_every", "budget_gb", "device", "transport", "threads"})
+# of those, the keys that do not change what a run computes at all (never compared when deciding a resume)
+RESUME_NOT_COMPARED = frozenset({"name", "out", "device", "transport", "threads"})
+
+
+def check_preset(mspec, preset: str | None) -> str:
+    """The model's preset (its default when None); an unknown one is a one-line refusal naming the known ones."""
+    preset = preset or mspec.default_preset
+    if preset not in mspec.presets:
+        raise ConfigError(f"unknown preset {preset!r} for model {mspec.name}; known presets: "
+                          f"{', '.join(mspec.presets)}")
+    return preset
