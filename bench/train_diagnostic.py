@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 
 from modfl.core import plugins  # noqa: E402
-from modfl.session import model_hints  # noqa: E402
+from modfl.core.nodes import model_hints  # noqa: E402
 
 
 def main() -> None:

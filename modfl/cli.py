@@ -16,6 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from modfl.cliopts import parse_extra, run_options
 from modfl.errors import ConfigError, UserError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -24,41 +25,20 @@ out = Console()
 err = Console(stderr=True)
 
 
-def _parse_extra(args: list[str]) -> dict[str, Any]:
-    """Plugin options given as --name value / --name=value / --flag / --no-flag (validated later by type)."""
-    extra: dict[str, Any] = {}
-    i = 0
-    while i < len(args):
-        a = args[i]
-        if not a.startswith("--") or a == "--":
-            raise ConfigError(f"unexpected argument {a!r}; options look like --name value")
-        body = a[2:]
-        if "=" in body:
-            name, val = body.split("=", 1)
-        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
-            name, val = body, args[i + 1]
-            i += 1
-        elif body.startswith("no-"):
-            name, val = body[3:], "false"
-        else:
-            name, val = body, "true"
-        extra[name.replace("-", "_")] = val
-        i += 1
-    return extra
-
-
-def _plugin_help(strategy: str | None, model: str | None) -> None:
+def _plugin_help(strategy: str | None, model: str | None, transport: str | None = None) -> None:
     from modfl.core import plugins
-    from modfl.core.runparams import DEFAULT_MODEL, DEFAULT_STRATEGY
+    from modfl.core.runparams import DEFAULT_MODEL, DEFAULT_STRATEGY, RUN_PARAM
     from modfl.session import plugin_params
     s, m = strategy or DEFAULT_STRATEGY, model or DEFAULT_MODEL
     try:
-        groups = plugin_params(s, m)
+        groups = plugin_params(s, m, transport)
         mspec = plugins.load("models", m)
     except UserError as e:
         err.print(f"[red]error:[/] {escape(str(e))}")
         raise typer.Exit(2)
-    t = Table(title=f"options of strategy {s!r}, model {m!r} (presets: {', '.join(mspec.presets)}) and its task")
+    tr = transport or RUN_PARAM["transport"].default
+    t = Table(title=f"options of strategy {s!r}, model {m!r} (presets: {', '.join(mspec.presets)}), its task and "
+                    f"transport {tr!r}")
     for c in ("from", "option", "type", "default", "help"):
         t.add_column(c)
     for sec, params in groups.items():
@@ -69,48 +49,37 @@ def _plugin_help(strategy: str | None, model: str | None) -> None:
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
              add_help_option=False)
+@run_options()
 def train(
     ctx: typer.Context,
+    run: dict,
     strategy: Optional[str] = typer.Option(None, help="strategy plugin (fedavg, iso, static, adaptive, ...)"),
     model: Optional[str] = typer.Option(None, help="model plugin"),
     preset: Optional[str] = typer.Option(None, help="model preset"),
-    clients: Optional[int] = typer.Option(None, help="number of clients n"),
-    rounds: Optional[int] = typer.Option(None, help="communication rounds R"),
-    local_epochs: Optional[int] = typer.Option(None, "--local-epochs", help="local epochs tau per phase"),
-    budget_gb: Optional[float] = typer.Option(None, "--budget-gb", help="stop before this many GB would be exceeded"),
-    eval_every: Optional[int] = typer.Option(None, "--eval-every", help="evaluate every k rounds (0 = only at end)"),
-    seed: Optional[int] = typer.Option(None, help="run seed"),
-    device: Optional[str] = typer.Option(None, help="torch device"),
-    transport: Optional[str] = typer.Option(None, help="client transport plugin (default memory)"),
-    threads: Optional[int] = typer.Option(None, help="CPU threads (0 = auto: the cores free at the start)"),
-    out_dir: Optional[str] = typer.Option(None, "--out", help="parent directory of run directories (default runs)"),
-    name: Optional[str] = typer.Option(None, help="run name"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML config file (a run's config.toml works)"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="resume the run in RUN_DIR from its last checkpoint"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     show_help: bool = typer.Option(False, "--help", "-h", help="show this help (with --strategy/--model: their options)"),
 ) -> None:
-    """Train a federation. Strategy, model and task options (e.g. --phi, --tau1) are accepted as extra flags."""
+    """Train a federation. Every run parameter is a flag (below); strategy, model, task and transport options (e.g.
+    --zeta, --phi, --samples-per-client) are accepted as extra flags."""
     if show_help:
         out.print(ctx.get_help())
-        _plugin_help(strategy, model)
+        _plugin_help(strategy, model, run.get("transport"))
         raise typer.Exit(0)
     global _run_dir
     from modfl.reporting.progress import RunDisplay
     from modfl.session import finish_run, resolve_config, resume_run, start_run
 
-    extra = _parse_extra(list(ctx.args))     # the plugins' own options (--zeta, --modules, --phi, ...)
-    flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
-             "local_epochs": local_epochs, "budget_gb": budget_gb, "eval_every": eval_every, "seed": seed,
-             "device": device, "transport": transport, "out": out_dir, "name": name, "threads": threads}
+    extra = parse_extra(list(ctx.args))     # the plugins' own options (--zeta, --modules, --phi, ...)
+    flags = {"strategy": strategy, "model": model, "preset": preset, **run}
     display = RunDisplay(out if not as_json else err, quiet=as_json)
     if resume is not None:
         if config is not None:
             raise ConfigError("--resume takes the run's own config.toml; do not pass --config with it")
         asm, run_dir = resume_run(resume, flags, extra, hooks=display.hooks())
     else:
-        cfg = resolve_config(flags, extra, config)
-        asm, run_dir = start_run(cfg, hooks=display.hooks())
+        asm, run_dir = start_run(resolve_config(flags, extra, config), hooks=display.hooks())
     _run_dir = run_dir          # for the resume hint if the run is interrupted
     fed = asm.federation
     display.metric, display.modules = asm.task.primary_metric, tuple(asm.partition.names)
@@ -139,7 +108,7 @@ def cost(
     """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes). Strategy
     options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5)."""
     from modfl.reporting.cost import estimate_methods
-    rows = estimate_methods(model, preset, clients, rounds, strategy, _parse_extra(list(ctx.args)), seed)
+    rows = estimate_methods(model, preset, clients, rounds, strategy, parse_extra(list(ctx.args)), seed)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
@@ -282,9 +251,7 @@ def main() -> None:
     # process it is the thread count (auto: the free cores) that keeps a step near its quiet time, not the policy
     # (docs/BENCHMARKS.md, loaded machine)
     from modfl.core.interrupts import signals_as_interrupts
-    from modfl.core.threads import threads_from_env
     _mount_commands()
-    threads_from_env()      # a client process started by a run uses the run's thread count
     try:
         # standalone_mode=False: click returns the exit code of typer.Exit instead of exiting, so it is passed on;
         # SIGTERM (systemd, docker stop, schedulers) takes Ctrl-C's path instead of killing the process mid-write

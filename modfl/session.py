@@ -1,52 +1,62 @@
-"""Resolving a run's configuration and assembling a Federation from plugins.
+"""Resolving a run's configuration and assembling a Federation from plugins: the one start of every run
+(docs/architecture.md, "How a run is assembled").
 
 Configuration layers, later wins: built-in defaults < `--config FILE.toml` < command-line flags. The resolved config is
 written to the run directory as `config.toml`, which `modfl train --config` accepts unchanged, so every run can be
 re-run. Layout:
 
-    [run]       name, seed, rounds, clients, local_epochs, eval_every, budget_gb, device, out, lr
+    [run]       the run parameters (modfl.core.runparams.RUN_PARAMS)
     [model]     name, preset, <the model's declared knobs>
     [strategy]  name, <the strategy's declared parameters>
     [task]      name, <the task's declared knobs>
+    [transport] <the transport's declared options>
+
+Every entry point - `modfl train` on any transport, `modfl drop serve`, Flower's simulation and deployment ServerApp,
+`modfl.train()` and every resume - goes through `launch`, so one bad config gets one message wherever it is given.
 """
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
-from dataclasses import dataclass
-import inspect
-import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
 from modfl.core import plugins
-from modfl.core.federation import Federation, Hooks
 from modfl.core.checks import check_device, check_writable_dir
+from modfl.core.federation import Federation, Hooks
+from modfl.core.nodes import build_task, knobs, make_node
 from modfl.core.params import Param, resolve_params
-from modfl.core.runparams import (DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAMS,  # noqa: F401
-                                  check_preset)
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
+from modfl.core.runparams import (DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
+                                  check_preset)
 from modfl.core.threads import apply_threads, choose_threads
-from modfl.core.transport import ClientNode
+from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
+SECTIONS = ("run", "model", "strategy", "task", "transport")
+# keys of `flags` that name plugins rather than run parameters
+PLUGIN_FLAGS = ("model", "strategy", "preset")
 
 
-def plugin_params(strategy: str, model: str) -> dict[str, tuple[Param, ...]]:
+def plugin_params(strategy: str, model: str, transport: str | None = None) -> dict[str, tuple[Param, ...]]:
+    """The options each plugin of a run declares (what `modfl train --help` lists beside the run parameters)."""
     mspec = plugins.load("models", model)
     sspec = plugins.load("strategies", strategy)
     tspec = plugins.load("tasks", mspec.task)
-    return {"strategy": sspec.params, "model": mspec.params, "task": tspec.params}
+    trspec = plugins.load("transports", transport or RUN_PARAM["transport"].default)
+    return {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
 
 
-def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_file: Path | None,
-                   data: Mapping[str, Any] | None = None) -> dict:
-    """Merge defaults, the config file (or `data`, a dict in its layout) and flags into a validated, resolved config."""
-    base: dict[str, dict] = {"run": {}, "model": {}, "strategy": {}, "task": {}, "transport": {}}
+# -- configuration ---------------------------------------------------------------------------------------------------
+def _file_layers(config_file: Path | None, data: Mapping[str, Any] | None) -> tuple[dict[str, dict], str]:
+    """The config file's (or dict's) tables, checked for shape; and how to name it in messages."""
+    base: dict[str, dict] = {sec: {} for sec in SECTIONS}
     if config_file is not None:
         data = load_toml(config_file)
     if data is not None:
@@ -59,30 +69,12 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
             if not isinstance(vals, dict):
                 raise ConfigError(f"{config_file}: {sec} must be a table ([{sec}])")
             base[sec].update(vals)
-    where_file = str(config_file) if config_file else "config"
-    # the names of the plugins decide which parameters exist
-    model_name = flags.get("model") or base["model"].get("name") or DEFAULT_MODEL
-    strat_name = flags.get("strategy") or base["strategy"].get("name") or DEFAULT_STRATEGY
-    mspec = plugins.load("models", str(model_name))
-    sspec = plugins.load("strategies", str(strat_name))
-    tspec = plugins.load("tasks", mspec.task)
-    task_name = base["task"].get("name", mspec.task)
-    if task_name != mspec.task:
-        raise ConfigError(f"{where_file}: model {model_name} serves task {mspec.task!r}, not {task_name!r}")
-    preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
+    return base, str(config_file) if config_file else "config"
 
-    run_given = {**tspec.run_defaults, **base["run"]}
-    for k in [p.name for p in RUN_PARAMS]:
-        if flags.get(k) is not None:
-            run_given[k] = flags[k]
-    run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
-    trspec = plugins.load("transports", run["transport"])  # unknown or broken: one line listing the known ones
 
-    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
-    given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
-    if flags.get("transport") and flags["transport"] != base["run"].get("transport", flags["transport"]):
-        # the file's [transport] options belong to the transport it named; another one starts from its own defaults
-        given["transport"] = {}
+def _route_extra(extra: Mapping[str, Any], sections: Mapping[str, tuple[Param, ...]], given: dict[str, dict],
+                 who: str) -> None:
+    """Put each plugin option (`--zeta 3`) into the table of the plugin that declares it."""
     for name, value in extra.items():
         for sec, params in sections.items():
             if any(p.name == name for p in params):
@@ -90,9 +82,34 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
                 break
         else:
             known = sorted({p.flag for ps in sections.values() for p in ps})
-            raise ConfigError(f"unknown option --{name.replace('_', '-')} for strategy {strat_name} / model "
-                              f"{model_name}; their options: {', '.join(known) or '(none)'}")
-    resolved = {
+            raise ConfigError(f"unknown option --{name.replace('_', '-')} for {who}; their options: "
+                              f"{', '.join(known) or '(none)'}")
+
+
+def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_file: Path | None,
+                   data: Mapping[str, Any] | None = None) -> dict:
+    """Merge defaults, the config file (or `data`, a dict in its layout) and flags into a validated, resolved config.
+    `flags`: run parameters by name plus model / strategy / preset; `extra`: the plugins' own options."""
+    base, where_file = _file_layers(config_file, data)
+    # the names of the plugins decide which parameters exist
+    mspec = plugins.load("models", str(flags.get("model") or base["model"].get("name") or DEFAULT_MODEL))
+    sspec = plugins.load("strategies", str(flags.get("strategy") or base["strategy"].get("name") or DEFAULT_STRATEGY))
+    tspec = plugins.load("tasks", mspec.task)
+    task_name = base["task"].get("name", mspec.task)
+    if task_name != mspec.task:
+        raise ConfigError(f"{where_file}: model {mspec.name} serves task {mspec.task!r}, not {task_name!r}")
+    preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
+    run_given = {**tspec.run_defaults, **base["run"]}
+    run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
+    run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
+    trspec = plugins.load("transports", run["transport"])  # unknown or broken: one line listing the known ones
+    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
+    given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
+    if flags.get("transport") and flags["transport"] != base["run"].get("transport", flags["transport"]):
+        # the file's [transport] options belong to the transport it named; another one starts from its own defaults
+        given["transport"] = {}
+    _route_extra(extra, sections, given, f"strategy {sspec.name} / model {mspec.name}")
+    return {
         "run": run,
         "model": {"name": mspec.name, "preset": preset, **resolve_params(mspec.params, given["model"],
                                                                         f"model {mspec.name}")},
@@ -101,201 +118,246 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "task": {"name": tspec.name, **resolve_params(tspec.params, given["task"], f"task {tspec.name}")},
         "transport": resolve_params(trspec.params, given["transport"], f"transport {trspec.name}"),
     }
-    return resolved
 
 
-def check_config(config: dict) -> None:
-    """What can be checked of a resolved config without building anything: paths, device, name. Called before a run
-    directory is made, so a refused start leaves nothing behind."""
+def resolve_config_dict(data: Mapping[str, Any]) -> dict:
+    """`resolve_config` for a config given as a dict in the config-file layout."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config must be a dict in the config-file layout or a TOML path, not {type(data).__name__}")
+    return resolve_config({}, {}, None, data=data)
+
+
+def with_transport(config: dict, name: str, **options: Any) -> dict:
+    """A copy of a resolved config on another transport (its [transport] options resolved against that one's)."""
+    spec = plugins.load("transports", name)
+    out = copy.deepcopy(config)
+    out["run"]["transport"] = spec.name
+    out["transport"] = resolve_params(spec.params, options, f"transport {spec.name}")
+    return out
+
+
+# -- checks made before anything is built -----------------------------------------------------------------------------
+def run_name(config: Mapping[str, Any]) -> str:
+    return config["run"]["name"] or f"{config['strategy']['name']}-{config['model']['name']}"
+
+
+def check_config(config: dict, at: Path | None = None) -> None:
+    """What can be checked of a resolved config without building anything: paths, device, name, the task's own
+    precheck. Called before a run directory is made, so a refused start leaves nothing behind. `at`: the run
+    directory itself when it is fixed (a resume, a drop server's HOME/run) instead of a new one under `--out`."""
     run = config["run"]
-    check_writable_dir(run["out"], "--out")
+    if at is None:
+        check_writable_dir(run["out"], "--out")
+    else:
+        check_writable_dir(at, "run directory")
     check_device(run["device"])
-    name = run["name"] or f"{config['strategy']['name']}-{config['model']['name']}"
+    name = run_name(config)
     if len(name) > MAX_NAME:
         raise ConfigError(f"--name is {len(name)} characters; at most {MAX_NAME} (it becomes a directory name)")
     tspec = plugins.load("tasks", config["task"]["name"])
     if tspec.precheck is not None:   # e.g. the GPD task's data root layout, before any data is generated or read
-        tspec.precheck(**_knobs(config["task"]))
+        tspec.precheck(**knobs(config["task"]))
 
 
 def precheck_strategy(sspec, config: dict, model) -> None:
     """Set up a copy of the strategy against the model's partition and plan its first phase, with placeholder sample
     counts: a bad --zeta or --modules is refused before the task builds (or generates) any data."""
-    import copy
     run = config["run"]
     part = model.partition()
     state = {k: v.detach() for k, v in model.state_dict().items()}
     n = run["clients"]
     ctx = build_context(part, state, n, {c: 1 for c in range(n)}, run["rounds"], run["local_epochs"], run["seed"])
-    probe = copy.deepcopy(sspec.factory(**_knobs(config["strategy"])))
+    probe = copy.deepcopy(sspec.factory(**knobs(config["strategy"])))
     probe.setup(ctx)
     if run["rounds"] > 0:
         plan_phase(ctx, probe.begin_round(0), where=f"strategy {probe.label()}, round 0")
 
 
-def _knobs(section: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in section.items() if k not in ("name", "preset")}
+def validate(config: dict, at: Path | None = None) -> None:
+    """Every check `launch` makes before it builds the task: `modfl drop init` runs it before writing a federation, so
+    a config it accepts is one the server will start."""
+    check_config(config, at)
+    check_transport(config, remote_ok=True)
+    torch.manual_seed(config["run"]["seed"])
+    precheck_strategy(plugins.load("strategies", config["strategy"]["name"]), config,
+                      plugins.build_model(config["model"])[1])
 
 
+def check_transport(config: Mapping[str, Any], link: Any = None, remote_ok: bool = False) -> None:
+    """A remote transport is started by its own command (which holds the link to its clients); others take none."""
+    spec = plugins.load("transports", config["run"]["transport"])
+    if spec.kind == plugins.REMOTE and link is None and not remote_ok:
+        raise ConfigError(f"transport {spec.name} serves remote clients; start it with "
+                          f"{spec.launcher or 'its own command'}, not modfl train")
+    if spec.kind != plugins.REMOTE and link is not None:
+        raise ValueError(f"transport {spec.name} ({spec.kind}) takes no link to remote clients")
+
+
+# -- assembly ---------------------------------------------------------------------------------------------------------
 class Assembled:
-    """Everything a run needs, built from a resolved config."""
+    """Everything a run needs, built from a resolved config; the transport's kind decides what is built here
+    (`TransportSpec.kind`): client nodes only for an in-process one, none for one that spawns its client programs or
+    whose remote clients connect (then no client data is read here at all)."""
 
-    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, remote=None,
+    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, link: Any = None,
                  threads: int = 0):
-        """`remote`: (transport factory(template) -> Transport, {client: enrolled samples}) for clients that run
-        elsewhere (a file drop): then no client is built here and no client data is read. `threads` > 0 overrides
-        the config's thread choice (a resumed auto run reuses the count it started with)."""
+        """`link`: a remote transport's connection to its clients (a Flower Grid, a drop server's home).
+        `threads` > 0 overrides the config's thread choice (a resumed auto run reuses the count it started with)."""
         self.config = config
         run = config["run"]
+        check_device(run["device"])
+        check_transport(config, link)
         mspec = plugins.load("models", config["model"]["name"])
         sspec = plugins.load("strategies", config["strategy"]["name"])
-        tspec = plugins.load("tasks", config["task"]["name"])
-        tspec_t = plugins.load("transports", run.get("transport", "memory"))
-        device = run["device"]
-        check_device(device)
-        self.threads = apply_threads(threads if threads else choose_threads(run.get("threads", 0)))
-        seed = run["seed"]
-        torch.manual_seed(seed)
-        self.model = plugins.build_model(config["model"])[1].to(device)
+        self.threads = apply_threads(threads or choose_threads(run.get("threads", 0)))
+        torch.manual_seed(run["seed"])
+        self.model = plugins.build_model(config["model"])[1].to(run["device"])
         # the strategy's own checks (zeta <= modules, known --modules) before the task, which may generate data
         precheck_strategy(sspec, config, self.model)
-        task_kwargs = _knobs(config["task"])
-        hints = model_hints(mspec, self.model)
-        if hints and _accepts(tspec.factory, "hints"):
-            task_kwargs["hints"] = hints
-        self.task = tspec.factory(num_clients=run["clients"], seed=seed, **task_kwargs)
+        self.task = build_task(config, mspec, self.model, run["clients"])
         self.partition = self.model.partition()
         self.partition.validate(self.model.state_dict().keys())
         global_state = {k: v.detach().to("cpu").clone() for k, v in self.model.state_dict().items()}
-        self.strategy = sspec.factory(**_knobs(config["strategy"]))
-        client_samples = None
-        if remote is not None:
-            make_transport, client_samples = remote
-            self.transport = make_transport(global_state)
-        else:
-            self.transport = self._local_transport(config, run_dir, tspec_t, global_state, seed, device)
+        self.strategy = sspec.factory(**knobs(config["strategy"]))
+        ctx = TransportContext(config=config, run_dir=Path(run_dir) if run_dir is not None else None,
+                               global_state=global_state, threads=self.threads)
+        self.transport, samples = self._transport(ctx, link)
         self.federation = Federation(
             model=self.model, task=self.task, strategy=self.strategy, transport=self.transport,
-            partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=seed,
+            partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=run["seed"],
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
-            hooks=hooks, config_hash=config_hash(_identity(config)), client_samples=client_samples)
+            hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads)
 
-    def _local_transport(self, config, run_dir, tspec_t, global_state, seed, device):
-        """In-process client nodes (the memory engine), or a transport that starts its own client processes."""
-        run = config["run"]
-        knobs = dict(config.get("transport", {}))
-        runners = [ClientNode(c, self.task.client_dataset(c), self.task.collate, self.task.batch_size, self.model,
-                                self.partition, global_state, seed, lr=run["lr"], device=device)
-                   for c in range(self.task.num_clients)]
-        if _accepts(tspec_t.factory, "context"):
-            ctx = TransportContext(config=config, run_dir=Path(run_dir) if run_dir is not None else None,
-                                   global_state=global_state,
-                                   client_samples={c: len(r.samples) for c, r in enumerate(runners)})
-            return tspec_t.factory(runners, context=ctx, **knobs)
-        return tspec_t.factory(runners, **knobs)
-
-
-@dataclass(frozen=True)
-class TransportContext:
-    """What a transport that runs its clients itself (a file drop with local client processes) needs to start them:
-    the resolved config (the clients build their node from it), the run directory, the initial model's tensors
-    (shapes and dtypes of updates) and the clients' sample counts (enrolment)."""
-    config: dict
-    run_dir: Path | None
-    global_state: Mapping[str, torch.Tensor]
-    client_samples: Mapping[int, int]
+    def _transport(self, ctx: TransportContext, link: Any):
+        """(transport, {client: samples}) in the one call form of the transport's kind."""
+        spec = plugins.load("transports", self.config["run"]["transport"])
+        opts = dict(self.config.get("transport", {}))
+        if spec.kind == plugins.REMOTE:
+            tr = spec.factory(ctx, link, **opts)
+            samples = tr.enrolled()
+            if samples is None:
+                raise TypeError(f"remote transport {spec.name} reports no enrolled clients (Transport.enrolled)")
+            return tr, dict(samples)
+        if spec.kind == plugins.SPAWNS:
+            samples = {c: len(self.task.client_dataset(c)) for c in range(self.task.num_clients)}
+            return spec.factory(replace(ctx, client_samples=samples), **opts), samples
+        nodes = [make_node(self.config, self.task, c, self.model, self.partition, ctx.global_state,
+                           self.config["run"]["device"]) for c in range(self.task.num_clients)]
+        samples = {n.client_id: n.num_samples for n in nodes}
+        return spec.factory(nodes, replace(ctx, client_samples=samples), **opts), samples
 
 
-def model_hints(mspec, model) -> dict:
-    """What a task learns from the built model: the plugin's task_hints plus its collate (ModelSpec.collate)."""
-    hints = dict(mspec.task_hints(model)) if mspec.task_hints is not None else {}
-    if mspec.collate is not None:
-        hints["collate"] = mspec.collate
-    return hints
-
-
-def _accepts(fn, name: str) -> bool:
-    """Whether `fn` takes keyword `name` (named, or through **kwargs)."""
-    params = inspect.signature(fn).parameters.values()
-    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
-
-
-def _identity(config: dict) -> dict:
-    """The part of the config that defines the run's trajectory (resume checks it)."""
+def identity(config: Mapping[str, Any]) -> dict:
+    """The part of the config that defines the run's trajectory (resume checks it): everything but the keys a resume
+    may change, the transport (and its [transport] options) and where the run lives."""
     run = {k: v for k, v in config["run"].items() if k not in RESUME_MUTABLE | {"out", "name"}}
-    # the transport (and its [transport] options) cannot change the trajectory, so they are not part of it
     return {"run": run, "model": config["model"], "strategy": config["strategy"], "task": config["task"]}
 
 
-def start_run(config: dict, hooks: Hooks | None = None, remote=None) -> tuple[Assembled, Path]:
-    """Check, make the run directory, assemble and write config/data; a refused start leaves no directory.
-    `remote(run_dir)` gives `Assembled`'s `remote` for clients that run elsewhere (Flower nodes), once the run
-    directory exists (their transport logs into it)."""
-    run = config["run"]
-    check_config(config)
-    sspec_label = config["strategy"]["name"]
-    name = run["name"] or f"{sspec_label}-{config['model']['name']}"
-    date = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    rd = RunDir.create(Path(run["out"]), name, date)
+# -- the one start ----------------------------------------------------------------------------------------------------
+def _run_dir(config: dict, at: Path | None) -> tuple[RunDir, bool, bool]:
+    """(run directory, fresh: no run there yet, made: created here). `at` None: a new dated one under --out."""
+    if at is None:
+        date = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        return RunDir.create(Path(config["run"]["out"]), run_name(config), date), True, True
+    rd = RunDir(Path(at))
+    if rd.config.exists():
+        stored = resolve_config({}, {}, rd.config)
+        if config_hash(identity(stored)) != config_hash(identity(config)):
+            raise UserError(f"{rd.config} is another run's configuration than the one given; restore it, or use "
+                            "a new run directory")
+        return rd, False, False
+    made = not rd.path.exists()
+    rd.checkpoints.mkdir(parents=True, exist_ok=True)
+    return rd, True, made
+
+
+def _recorded_threads(rd: RunDir, config: dict) -> int:
+    """A resumed auto-thread run reuses the count it started with (it can change float reduction order)."""
+    if config["run"]["threads"] or not rd.latest.exists():
+        return 0
+    info = read_json(rd.latest, "; the run cannot be resumed from it")
+    return int(info.get("threads", 0) or 0) if isinstance(info, dict) else 0
+
+
+def launch(config: dict, *, at: Path | None = None, hooks: Hooks | None = None, link: Any = None
+           ) -> tuple[Assembled, Path]:
+    """Check, make or reopen the run directory, assemble, and either check the first phase (a fresh run) or restore
+    the last checkpoint (a run directory that already holds this run). A refused fresh start leaves no directory.
+
+    `at`: a fixed run directory (a resume, a drop server's HOME/run); None makes a new one under [run] out.
+    `link`: a remote transport's connection to its clients (given by the command that serves them)."""
+    check_config(config, at)
+    check_transport(config, link)
+    rd, fresh, made = _run_dir(config, at)
     try:
-        asm = Assembled(config, rd, hooks, remote=remote(rd) if remote is not None else None)
-        asm.federation.check_first_phase()
+        asm = Assembled(config, rd.path, hooks, link=link, threads=0 if fresh else _recorded_threads(rd, config))
+        if fresh:
+            asm.federation.check_first_phase()
+        else:
+            asm.federation.resume()
     except BaseException:
-        # nothing was trained: do not leave an empty run directory behind
-        shutil.rmtree(rd.path, ignore_errors=True)
+        if made:     # nothing was trained: do not leave an empty run directory behind
+            shutil.rmtree(rd.path, ignore_errors=True)
         raise
-    rd.write_config(config)
-    desc = asm.task.describe()
+    if fresh or load_toml(rd.config) != _as_written(config):
+        rd.write_config(config)     # a resume's changed keys: only once the checkpoint is restored and verified
+    desc = asm.task.describe() if fresh else None
     if desc:  # e.g. which scenes each client holds
         rd.write_json(rd.data, desc)
     return asm, rd.path
 
 
-def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any],
-               hooks: Hooks | None = None) -> tuple[Assembled, Path]:
+def _as_written(config: dict) -> dict:
+    """The config as config.toml holds it after a round trip (None values are left out)."""
+    return {sec: {k: v for k, v in vals.items() if v is not None} for sec, vals in config.items()}
+
+
+def start_run(config: dict, hooks: Hooks | None = None, link: Any = None) -> tuple[Assembled, Path]:
+    """A new run directory under [run] out (`launch` with no fixed directory)."""
+    return launch(config, hooks=hooks, link=link)
+
+
+def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any]) -> dict:
+    """The one resume rule: the run's own config.toml, with only the [run] keys in RESUME_MUTABLE changed by `flags`
+    and --rounds not below the rounds already completed; any other change is refused in one line."""
     rd = RunDir(run_dir)
-    run_dir, cfg_path = rd.path, rd.config
-    if not cfg_path.exists():
-        raise UserError(f"--resume {run_dir}: no config.toml there; is this a modfl run directory?")
-    # no latest.json: killed during round 0; Federation.resume starts it over (the untrained evaluation is kept)
-    info = read_json(rd.latest, "; the run cannot be resumed from it") if rd.latest.exists() else None
-    stored = load_toml(cfg_path)
+    if not rd.config.exists():
+        raise UserError(f"--resume {rd.path}: no config.toml there; is this a modfl run directory?")
+    stored = load_toml(rd.config)
     if not all(isinstance(stored.get(sec), dict) for sec in ("run", "model", "strategy")):
-        raise UserError(f"{cfg_path} is damaged: it lacks its [run], [model] or [strategy] table")
+        raise UserError(f"{rd.config} is damaged: it lacks its [run], [model] or [strategy] table")
     for what in ("model", "strategy"):
-        want = flags.get(what)
-        have = stored.get(what, {}).get("name")
-        if want and want != have:
-            raise ConfigError(f"--resume {run_dir}: that run used {what} {have!r}, not {want!r}; "
-                              f"drop --{what} or start a new run")
+        if flags.get(what) and flags[what] != stored[what].get("name"):
+            raise ConfigError(f"--resume {rd.path}: that run used {what} {stored[what].get('name')!r}, not "
+                              f"{flags[what]!r}; drop --{what} or start a new run")
     if flags.get("preset") and flags["preset"] != stored["model"].get("preset"):
-        raise ConfigError(f"--resume {run_dir}: that run used preset {stored['model'].get('preset')!r}; "
+        raise ConfigError(f"--resume {rd.path}: that run used preset {stored['model'].get('preset')!r}; "
                           "the preset cannot change on resume")
-    by_name = {p.name: p for p in RUN_PARAMS}
-    changed = {k: by_name[k].coerce(v, f"--resume {run_dir}") if k in by_name else v for k, v in flags.items()
-               if v is not None and k not in ("model", "strategy", "preset") and stored["run"].get(k) != v}
+    changed = {k: RUN_PARAM[k].coerce(v, f"--resume {rd.path}") if k in RUN_PARAM else v for k, v in flags.items()
+               if v is not None and k not in PLUGIN_FLAGS and stored["run"].get(k) != v}
     bad = sorted(set(changed) - RESUME_MUTABLE)
     if bad or extra:
-        names = [f"--{k.replace('_', '-')}" for k in bad] + [f"--{k.replace('_', '-')}" for k in extra]
-        raise ConfigError(f"--resume {run_dir}: {', '.join(names)} cannot change when resuming "
-                          f"(only {', '.join('--' + k.replace('_', '-') for k in sorted(RESUME_MUTABLE))} can)")
+        names = [f"--{k.replace('_', '-')}" for k in [*bad, *extra]]
+        raise ConfigError(f"--resume {rd.path}: {', '.join(names)} cannot change when resuming "
+                          f"(only {', '.join(RUN_PARAM[k].flag for k in sorted(RESUME_MUTABLE))} can)")
+    info = read_json(rd.latest, "; the run cannot be resumed from it") if rd.latest.exists() else None
     done = int(info.get("next_round", 0)) if isinstance(info, dict) else 0
     if "rounds" in changed and changed["rounds"] < done:
-        raise ConfigError(f"--resume {run_dir}: --rounds {changed['rounds']} is below the {done} rounds already "
+        raise ConfigError(f"--resume {rd.path}: --rounds {changed['rounds']} is below the {done} rounds already "
                           f"completed; give --rounds {done} or more")
-    config = resolve_config({}, {}, cfg_path)
-    for k, v in changed.items():
-        config["run"][k] = v
-    check_device(config["run"]["device"])
-    # an auto thread count is kept from the run's start: the count can change float reduction order, and a resumed
-    # run ends bitwise like an uninterrupted one
-    threads = int(info.get("threads", 0) or 0) if isinstance(info, dict) and not config["run"]["threads"] else 0
-    asm = Assembled(config, rd, hooks, threads=threads)
-    asm.federation.resume()
-    if changed:  # only once the checkpoint has been restored and verified
-        rd.write_config(config)
-    return asm, run_dir
+    config = resolve_config({}, {}, rd.config)
+    config["run"].update(changed)
+    if "transport" in changed and changed["transport"] != stored["run"].get("transport"):
+        config = with_transport(config, changed["transport"])
+    return config
+
+
+def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any],
+               hooks: Hooks | None = None) -> tuple[Assembled, Path]:
+    """Continue the run in `run_dir` from its last checkpoint (no latest.json: killed during round 0, started over)."""
+    return launch(resume_config(run_dir, flags, extra), at=RunDir(run_dir).path, hooks=hooks)
 
 
 def finish_run(asm: Assembled, run_dir: Path) -> dict:
@@ -327,19 +389,9 @@ def train(config: Mapping[str, Any] | str | Path, *, resume: str | Path | None =
             raise ConfigError("resume takes the run's own config.toml; do not pass a config with it")
         asm, run_dir = resume_run(Path(resume), {}, {}, hooks=hooks)
     else:
-        if isinstance(config, (str, Path)):
-            cfg = resolve_config({}, {}, Path(config))
-        else:
-            cfg = resolve_config_dict(config)
+        cfg = resolve_config({}, {}, Path(config)) if isinstance(config, (str, Path)) else resolve_config_dict(config)
         asm, run_dir = start_run(cfg, hooks=hooks)
     if on_start is not None:
         on_start(asm, run_dir)
     asm.federation.run()
     return finish_run(asm, run_dir)
-
-
-def resolve_config_dict(data: Mapping[str, Any]) -> dict:
-    """`resolve_config` for a config given as a dict in the config-file layout."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"config must be a dict in the config-file layout or a TOML path, not {type(data).__name__}")
-    return resolve_config({}, {}, None, data=data)

@@ -209,7 +209,8 @@ def test_a_transport_plugin_is_selected_by_name_and_gives_the_same_run(monkeypat
             yield from reversed(list(super().run_phase(work)))
 
     monkeypatch.setitem(plugins._cache, ("transports", "reversed"),
-                        TransportSpec("reversed", "memory, replies in reverse client order", Reversed))
+                        TransportSpec("reversed", "memory, replies in reverse client order",
+                                      lambda nodes, ctx: Reversed(nodes)))
     ref = toy_federation("adaptive", clients=4, rounds=2, extra={"zeta": 2})
     ref.federation.run()
     other = toy_federation("adaptive", clients=4, rounds=2, extra={"zeta": 2}, transport="reversed")

@@ -449,20 +449,33 @@ def test_auto_threads_honour_an_explicit_omp_num_threads(monkeypatch):
     assert choose_threads(0) == 3 and choose_threads(2) == 2
 
 
-def test_threads_option_and_config_key_reach_torch_and_client_processes(capsys, tmp_path, monkeypatch):
+def test_threads_option_and_config_key_reach_torch_and_the_checkpoint(capsys, tmp_path):
     import torch
-    from modfl.core import threads
-    monkeypatch.delenv(threads.ENV_THREADS, raising=False)
     before = torch.get_num_threads()
     try:
         code, out, err = main(capsys, *TOY, "--rounds", "1", "--threads", "2", "--out", str(tmp_path), "--json")
         assert code == 0, err
-        assert torch.get_num_threads() == 2 and os.environ[threads.ENV_THREADS] == "2"
+        assert torch.get_num_threads() == 2
         run_dir = Path(json.loads(out)["run_dir"])
         assert "threads = 2" in (run_dir / "config.toml").read_text()
         assert json.loads((run_dir / "checkpoints" / "latest.json").read_text())["threads"] == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_client_programs_get_the_run_thread_count_on_their_command_line(tmp_path, monkeypatch):
+    # one channel: the run's resolved count goes to the drop clients it starts as --threads, not through the environment
+    import subprocess
+    from types import SimpleNamespace
+    from modfl.transports.filedrop import plugin
+    from modfl.transports.filedrop.layout import DropLayout
+    seen = []
+    monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: seen.append((cmd, kw)) or SimpleNamespace(returncode=0))
+    ctx = SimpleNamespace(run_dir=tmp_path, config={"run": {"device": "cpu"}}, threads=3)
+    plugin._spawner(ctx, DropLayout(tmp_path / "drop"), ["c000", "c001"])(["c001"], 0, 0)
+    (cmd, kw), = seen
+    assert cmd[cmd.index("--threads") + 1] == "3" and cmd[cmd.index("--shard") + 1] == "1/2"
+    assert not any(k.startswith("MODFL_THREADS") for k in kw["env"])
 
 
 def test_cli_entry_leaves_the_openmp_wait_policy_alone():

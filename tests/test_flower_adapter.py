@@ -18,7 +18,7 @@ from modfl.engines import flower as flower_pkg  # noqa: E402
 from modfl.engines.flower import client_app, wire  # noqa: E402
 from modfl.engines.flower.server import LOG_FILE, FlowerTransport  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
-from modfl.session import Assembled, resolve_config  # noqa: E402
+from modfl.session import Assembled, resolve_config, with_transport  # noqa: E402
 
 
 def _config(strategy="adaptive", clients=4, rounds=3, seed=1, **extra):
@@ -32,16 +32,12 @@ def _pair(cfg, run_dir=None, grid=None):
     mem = Assembled(cfg, None)
     mem.federation.run()
     n = cfg["run"]["clients"]
-    box = {}
-
-    def make(_state):
-        box["t"] = FlowerTransport(grid or FakeGrid(n), cfg, n, log_dir=run_dir)
-        return box["t"]
-
-    fl = Assembled(cfg, run_dir, remote=(make, {c: len(mem.task.client_dataset(c)) for c in range(n)}))
+    # the deployment's remote transport, its link a fake Grid: the nodes' hello gives the sample counts
+    fl = Assembled(with_transport(cfg, "flower-deployment"), run_dir, link=grid or FakeGrid(n))
+    assert fl.federation.ctx.client_samples == {c: len(mem.task.client_dataset(c)) for c in range(n)}
     fl.federation.run()
-    box["t"].close()
-    return mem, fl, box["t"]
+    fl.transport.close()
+    return mem, fl, fl.transport
 
 
 def _equal(a, b):
@@ -175,7 +171,7 @@ def test_iso_and_resume_use_the_clients_states(tmp_path):
     mem.federation.run()
     n = 4
     (tmp_path / "iso").mkdir()
-    fl = Assembled(cfg, tmp_path / "iso", remote=(lambda s: FlowerTransport(FakeGrid(n), cfg, n), {c: 24 for c in range(n)}))
+    fl = Assembled(with_transport(cfg, "flower-deployment"), tmp_path / "iso", link=FakeGrid(n))
     fl.federation.run()
     assert fl.federation.state.last_eval == mem.federation.state.last_eval
     # the run's end as modfl train does it: iso's final client models are pulled before the transport closes
@@ -188,10 +184,10 @@ def test_iso_and_resume_use_the_clients_states(tmp_path):
     cfg = _config("adaptive", rounds=3)
     cfg["run"]["rounds"] = 2
     n = 4
-    first = Assembled(cfg, tmp_path, remote=(lambda s: FlowerTransport(FakeGrid(n), cfg, n), {c: 24 for c in range(n)}))
+    first = Assembled(with_transport(cfg, "flower-deployment"), tmp_path, link=FakeGrid(n))
     first.federation.run()
     cfg3 = _config("adaptive", rounds=3)
-    cont = Assembled(cfg3, tmp_path, remote=(lambda s: FlowerTransport(FakeGrid(n), cfg3, n), {c: 24 for c in range(n)}))
+    cont = Assembled(with_transport(cfg3, "flower-deployment"), tmp_path, link=FakeGrid(n))
     assert cont.federation.resume() == 2
     cont.federation.run()
     straight = Assembled(cfg3, None)
@@ -227,7 +223,7 @@ def test_missing_extra_is_one_line_with_the_install_command(monkeypatch):
     assert "pip install 'modfl[flower]'" in str(e.value) and "ray" in str(e.value) and "\n" not in str(e.value)
     from modfl.engines.flower.plugin import PLUGIN
     with pytest.raises(UserError, match="modfl\\[flower\\]"):
-        PLUGIN.factory([], context=None)
+        PLUGIN.factory(None)
 
 
 def test_cli_without_the_extra_says_how_to_install_it(tmp_path):

@@ -53,8 +53,9 @@ class Federation:
                  partition: ModulePartition, global_state: dict[str, torch.Tensor], rounds: int, seed: int,
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
                  hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
-                 client_samples: dict[int, int] | None = None):
+                 client_samples: dict[int, int] | None = None, threads: int | None = None):
         self.model = model
+        self.threads = threads          # the run's thread count, recorded in checkpoints (a resume reuses it)
         self.task = task
         self.strategy = strategy
         self.transport = transport
@@ -298,7 +299,7 @@ class Federation:
             "strategy": self.strategy.state_dict(), "compute_s": {str(k): v for k, v in self.state.compute_s.items()},
             "wall_s": self.state.wall_s, "last_eval": self.state.last_eval, "config_hash": self.config_hash,
             "ledger_rows": len(self.ledger.rows), "metrics_lines": len(self.metrics_lines),
-            "threads": torch.get_num_threads(),
+            "threads": self.threads or torch.get_num_threads(),
         }
         rd.write_json(rd.latest, info)
         for old in rd.checkpoints.glob("round_*.safetensors"):

@@ -91,15 +91,30 @@ class TaskSpec:
         _derive_params(self)
 
 
+#: the kinds of transport (`TransportSpec.kind`): what the session builds for each, and the one call form its factory
+#: gets (docs/architecture.md, "How a run is assembled")
+IN_PROCESS = "in-process"    # clients in this process: the session builds every ClientNode; factory(nodes, ctx, **knobs)
+SPAWNS = "spawns"            # client programs it starts itself; no node is built here; factory(ctx, **knobs)
+REMOTE = "remote"            # remote clients that connect: started by its own command, which hands over its `link`
+                             # (a Flower Grid, a drop server's home); factory(ctx, link, **knobs)
+TRANSPORT_KINDS = (IN_PROCESS, SPAWNS, REMOTE)
+
+
 @dataclass(frozen=True)
 class TransportSpec:
     name: str
     description: str
-    factory: Callable[..., Any]                 # factory(**params) -> Transport (see modfl.core.transport)
+    factory: Callable[..., Any]                 # see `kind` for its call form; returns a Transport (modfl.core.transport)
     params: tuple[Param, ...] = ()
     config: type | None = None
+    kind: str = IN_PROCESS
+    #: a remote transport's own command (said when `modfl train --transport NAME` is tried instead)
+    launcher: str = ""
 
     def __post_init__(self):
+        if self.kind not in TRANSPORT_KINDS:
+            raise TypeError(f"TransportSpec {self.name!r}: kind must be one of {', '.join(TRANSPORT_KINDS)}, "
+                            f"not {self.kind!r}")
         _derive_params(self)
 
 

@@ -25,9 +25,6 @@ import os
 import time
 from typing import Callable, Sequence
 
-ENV_THREADS = "MODFL_THREADS"
-
-
 def usable_cpus() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -99,17 +96,9 @@ def choose_threads(requested: int) -> int:
 
 
 def apply_threads(n: int) -> int:
-    """Set torch's intra-op thread count, and pass it to client processes started from here (they inherit the
-    environment); returns n."""
+    """Set torch's intra-op thread count; returns n. A run's client programs get the count on their command line
+    (`modfl drop client --threads N`) or in their own config, never through an environment variable of modfl's."""
     import torch
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
-    os.environ[ENV_THREADS] = str(n)
     return n
-
-
-def threads_from_env() -> None:
-    """In a client process started by a run: use the thread count the run chose."""
-    v = os.environ.get(ENV_THREADS, "")
-    if v.isdigit() and int(v) > 0:
-        apply_threads(int(v))

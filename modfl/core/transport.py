@@ -77,10 +77,28 @@ class Transport(ABC):
     def close(self) -> None:
         """The run is over (`session.finish_run`): deliver what is still owed to the clients, release the engine."""
 
+    def enrolled(self) -> Mapping[int, int] | None:
+        """A remote transport's clients and the sample counts they enrolled with (a drop's enrolment, Flower nodes'
+        hello): their weights, and the most each may claim. None: the session takes them from the task."""
+        return None
+
     def absent(self) -> tuple[int, ...]:
         """Participants of the last `run_phase` that the transport gave up on (a file-drop deadline reached with a
         quorum): the loop then aggregates over those who answered, weights renormalised. Empty: everyone must answer."""
         return ()
+
+
+@dataclass(frozen=True)
+class TransportContext:
+    """What a transport factory gets besides its own options (docs/architecture.md, "How a run is assembled"): the
+    resolved config (client programs build their node from it), the run directory, the initial model's tensors
+    (shapes and dtypes of updates), the run's thread count (handed to client programs it starts) and the clients'
+    sample counts (None for a remote transport, which learns them from its clients' enrolment)."""
+    config: Mapping[str, Any]
+    run_dir: Any
+    global_state: Mapping[str, torch.Tensor]
+    threads: int
+    client_samples: Mapping[int, int] | None = None
 
 
 class ClientNode:

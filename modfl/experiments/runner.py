@@ -28,15 +28,16 @@ from typing import Any, Callable, Sequence
 
 from modfl.core.interrupts import Terminated
 from modfl.core.rundir import atomic_write_text
+from modfl.core.runparams import RESUME_MUTABLE, RESUME_NOT_COMPARED, RUN_PARAM
 from modfl.errors import ConfigError, UserError
 from modfl.experiments.suite import PlannedRun, Suite, config_text
 from modfl.reporting.runload import load_run
 
-# [run] keys `modfl train --resume` may change (modfl.session.RESUME_MUTABLE, minus the transport and device, which do
-# not change what a run computes and are therefore not compared)
-RESUMABLE = ("rounds", "eval_every", "budget_gb")
-_FLAG = {"rounds": "--rounds", "eval_every": "--eval-every", "budget_gb": "--budget-gb"}
-_NOT_COMPARED = {("run", "name"), ("run", "out"), ("run", "device"), ("run", "transport")}
+# the one resume rule (modfl.core.runparams): the [run] keys a resume may change that change what a run computes
+# (the others - transport, device, threads, where the run lives - are never compared)
+RESUMABLE = tuple(sorted(RESUME_MUTABLE - RESUME_NOT_COMPARED))
+_FLAG = {k: RUN_PARAM[k].flag for k in RESUMABLE}
+_NOT_COMPARED = {("run", k) for k in RESUME_NOT_COMPARED}
 
 
 @dataclass
@@ -128,9 +129,17 @@ def classify(run: PlannedRun) -> RunStatus:
     return RunStatus(run, "done")
 
 
-def train_command(st: RunStatus) -> list[str]:
+def run_threads(threads: int | None, jobs: int) -> int:
+    """Threads per run: --threads; else an OMP_NUM_THREADS the user set; else cores / jobs. It reaches each run as
+    its `--threads` flag, the run's one thread-count channel (docs/architecture.md, "Threads")."""
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return threads or (int(env) if env.isdigit() and int(env) > 0 else max(1, (os.cpu_count() or 1) // max(1, jobs)))
+
+
+def train_command(st: RunStatus, threads: int | None = None) -> list[str]:
+    """The `modfl train` command line of a run (with `--threads` when the suite chose a count)."""
     run = st.run
-    base = [sys.executable, "-m", "modfl.cli", "train"]
+    base = [sys.executable, "-m", "modfl.cli", "train"] + (["--threads", str(threads)] if threads else [])
     if st.state in ("resume", "extend"):
         cmd = base + ["--resume", str(run.run_dir)]
         for k, v in (st.changes or {}).items():
@@ -242,15 +251,14 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
     total_rounds = sum(planned_rounds(st.run) for st in statuses)
     running: list[tuple[RunStatus, subprocess.Popen, float, Any, Path]] = []
     queue = list(todo)
-    env = dict(os.environ)
-    if threads:                      # --threads wins; else an OMP_NUM_THREADS the user set; else cores / jobs
-        env["OMP_NUM_THREADS"] = str(threads)
-    else:
-        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // max(1, jobs))))
-    env["MKL_NUM_THREADS"] = env["OMP_NUM_THREADS"]
+    per_run = run_threads(threads, jobs)
+    # modfl reads the count from --threads; the OpenMP variables only keep the other libraries' pools (open3d, BLAS)
+    # within the same budget
+    env = dict(os.environ, OMP_NUM_THREADS=str(per_run), MKL_NUM_THREADS=str(per_run))
     finished_rounds = sum(planned_rounds(o.run) for o in outcomes)
     try:
-        _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s)
+        _loop(queue, running, outcomes, eta, (env, per_run), jobs, finished_rounds, total_rounds, statuses,
+              on_update, poll_s)
     except KeyboardInterrupt as e:
         # Ctrl-C reaches the children too (same process group) and `modfl train` stops at once; wait for them so no
         # run is moved while it still writes, then leave the staged runs for the next invocation to move and resume.
@@ -271,7 +279,8 @@ def execute(statuses: Sequence[RunStatus], *, jobs: int = 1, threads: int | None
     return outcomes
 
 
-def _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s):
+def _loop(queue, running, outcomes, eta, launch, jobs, finished_rounds, total_rounds, statuses, on_update, poll_s):
+    env, threads = launch       # the children's environment, and the thread count each run gets as --threads
     while queue or running:
         while queue and len(running) < jobs:
             st = queue.pop(0)
@@ -280,9 +289,10 @@ def _loop(queue, running, outcomes, eta, env, jobs, finished_rounds, total_round
             st.run.staging.mkdir(parents=True, exist_ok=True)
             log = st.run.run_dir.parent / f"{st.run.run_dir.name}.log"
             fh = open(log, "a", encoding="utf-8")
-            fh.write(f"$ {' '.join(train_command(st))}\n")
+            cmd = train_command(st, threads)
+            fh.write(f"$ {' '.join(cmd)}\n")
             fh.flush()
-            p = subprocess.Popen(train_command(st), stdout=fh, stderr=subprocess.STDOUT, env=env)
+            p = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
             running.append((st, p, time.perf_counter(), fh, log))
         still = []
         for st, p, t0, fh, log in running:

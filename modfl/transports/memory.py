@@ -10,7 +10,7 @@ from typing import Iterator, Mapping, Sequence
 
 import torch
 
-from modfl.core.plugins import TransportSpec
+from modfl.core.plugins import IN_PROCESS, TransportSpec
 from modfl.core.transport import ClientRunner, PhaseWork, Reply, Transport
 
 
@@ -34,8 +34,13 @@ class MemoryTransport(Transport):
             self.runners[cid].receive(st)
 
 
+def _memory(nodes, context) -> MemoryTransport:
+    return MemoryTransport(nodes)
+
+
 PLUGIN = TransportSpec(
     name="memory",
     description="in-process clients, trained one after another (the default engine)",
-    factory=MemoryTransport,
+    factory=_memory,
+    kind=IN_PROCESS,
 )

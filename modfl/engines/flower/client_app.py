@@ -1,7 +1,7 @@
 """The generic modfl ClientApp: one `ClientNode` per Flower node, whatever the model plugin and strategy.
 
 A node learns the federation's resolved config from the server's hello (and keeps it in `context.state`), builds its
-`ClientNode` from it with the filedrop client's `build_node` (its partition from `node_config["partition-id"]`, or its
+`ClientNode` from it with `modfl.core.nodes.build_node` (its partition from `node_config["partition-id"]`, or its
 own data from `node_config["data-root"]`), and from then on answers the server's messages: apply pending broadcasts,
 train a phase and reply with the update, hand over or restore its local state (checkpoints and resume).
 
@@ -26,6 +26,7 @@ require_flower()
 from flwr.app import ConfigRecord, Context, Message, RecordDict  # noqa: E402
 from flwr.clientapp import ClientApp  # noqa: E402
 
+from modfl.core.nodes import ClientData, build_node  # noqa: E402
 from modfl.core.rundir import load_tensors, save_tensors  # noqa: E402
 from modfl.core.transport import ClientNode  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
@@ -70,7 +71,6 @@ def _config(rec: ConfigRecord, context: Context) -> tuple[dict, str]:
 
 
 def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None]:
-    from modfl.transports.filedrop.client import ClientData, build_node
     pid, num, root, state_dir, device = _node_config(context)
     config, h = _config(rec, context)
     n = int(config["run"]["clients"])
@@ -81,9 +81,9 @@ def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | 
     device = device or config["run"]["device"]
     key = (h, pid, root, device)
     if key not in _NODES:
-        node = build_node(config, ClientData(root=root) if root else ClientData(shard=(pid, n)), device)
         # the modfl client id is the partition id (it seeds the client's local updates), whatever data it holds
-        node.client_id = pid
+        node = build_node(config, ClientData(root=root) if root else ClientData(shard=(pid, n)), device,
+                          client_id=pid)
         _NODES[key] = (node, {k: v.clone() for k, v in node.state.items()})
     node, initial = _NODES[key]
     spath = Path(state_dir) / STATE_FILE if state_dir else None

@@ -57,6 +57,10 @@ class FlowerTransport(Transport):
         self._closed = False
         self._connect(wait_nodes_s, poll_s)
 
+    def enrolled(self) -> dict[int, int]:
+        """The sample count each node declared in its hello (its weight, and the most its replies may claim)."""
+        return dict(self.samples)
+
     # -- messages ---------------------------------------------------------------------------------------------------------
     def _log(self, rows: list[tuple]) -> None:
         if self.log_path is None or not rows:

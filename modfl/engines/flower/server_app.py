@@ -17,25 +17,19 @@ require_flower()
 
 from flwr.serverapp import ServerApp  # noqa: E402
 
-from modfl.core.rundir import RunDir  # noqa: E402
-from modfl.engines.flower.server import LOG_FILE, FlowerTransport  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
 
 
 def run_deployed(grid, config: dict, *, wait_nodes_s: float = 600.0, reply_timeout_s: float | None = None) -> dict:
-    """Run the federation `config` (resolved) with its clients on the Grid's nodes; returns the run's summary."""
-    from modfl.session import finish_run, start_run
-    tr = FlowerTransport(grid, config, int(config["run"]["clients"]), wait_nodes_s=wait_nodes_s,
-                         reply_timeout_s=reply_timeout_s)
-
-    def remote(rd: RunDir):
-        tr.log_path = rd.path / LOG_FILE
-        # the nodes' enrolled sample counts weigh (and cap) their updates; the server never reads client data
-        return (lambda _state: tr, dict(tr.samples))
-
-    asm, run_dir = start_run(config, remote=remote)
+    """Run the federation `config` (resolved) with its clients on the Grid's nodes; returns the run's summary. The
+    nodes' enrolled sample counts weigh (and cap) their updates; the server never reads client data."""
+    from modfl.session import finish_run, launch, with_transport
+    config = with_transport(config, "flower-deployment", wait_nodes_s=wait_nodes_s,
+                            reply_timeout_s=reply_timeout_s or 0.0)
+    asm, run_dir = launch(config, link=grid)
     asm.federation.run()
     return finish_run(asm, run_dir)
+
 
 app = ServerApp()
 
@@ -49,7 +43,6 @@ def main(grid, context) -> None:
     config = resolve_config({}, {}, Path(str(rc["config"])))
     if rc.get("out"):
         config["run"]["out"] = str(rc["out"])
-    config["run"]["transport"] = "flower"
     timeout = float(rc.get("reply-timeout-s", 0) or 0)
     summary = run_deployed(grid, config, wait_nodes_s=float(rc.get("wait-nodes-s", 600)),
                            reply_timeout_s=timeout or None)

@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from modfl.cliopts import parse_extra, run_options
 from modfl.core.plugins import CommandSpec
 from modfl.errors import ConfigError, UserError
 
@@ -37,28 +38,31 @@ def _home(home: Path) -> dict:
         raise UserError(f"{path}: unreadable ({e}); restore it from a backup") from None
 
 
+# [run] keys a drop federation decides itself: its run directory is HOME/run, its transport the drop
+DROP_DECIDES = ("out", "transport")
+
+
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@run_options(exclude=DROP_DECIDES)
 def init(ctx: typer.Context,
+         run: dict,
          home: Path = typer.Argument(..., help="server home directory (created)"),
          drop: Optional[Path] = typer.Option(None, help="the drop folder (default HOME/drop)"),
          config: Optional[Path] = typer.Option(None, "--config", help="TOML config (a run's config.toml works)"),
          strategy: Optional[str] = typer.Option(None), model: Optional[str] = typer.Option(None),
-         preset: Optional[str] = typer.Option(None), clients: Optional[int] = typer.Option(None),
-         rounds: Optional[int] = typer.Option(None), seed: Optional[int] = typer.Option(None),
-         local_epochs: Optional[int] = typer.Option(None, "--local-epochs"),
-         eval_every: Optional[int] = typer.Option(None, "--eval-every")) -> None:
-    """Create a federation: the server's key, the resolved configuration (same options as modfl train), the drop."""
-    from modfl.cli import _parse_extra
+         preset: Optional[str] = typer.Option(None)) -> None:
+    """Create a federation: the server's key, the resolved configuration (the run options of modfl train, and the
+    plugins' own), the drop. The configuration gets every check modfl drop serve makes before it starts."""
     from modfl.core.rundir import dump_toml
-    from modfl.session import resolve_config
+    from modfl.session import resolve_config, validate
     from modfl.transports.filedrop.enrolment import init_server_state
     from modfl.transports.filedrop.layout import DropLayout
     home = Path(home)
     if (home / HOME_FILE).exists():
         raise UserError(f"{home}: already a file-drop server home; use it, or choose a new directory")
-    flags = {"strategy": strategy, "model": model, "preset": preset, "clients": clients, "rounds": rounds,
-             "seed": seed, "local_epochs": local_epochs, "eval_every": eval_every}
-    cfg = resolve_config(flags, _parse_extra(list(ctx.args)), config)
+    flags = {"strategy": strategy, "model": model, "preset": preset, **run}
+    cfg = resolve_config(flags, parse_extra(list(ctx.args)), config)
+    validate(cfg, at=home / "run")
     drop_dir = Path(drop) if drop else home / "drop"
     home.mkdir(parents=True, exist_ok=True)
     st = init_server_state(home / "state", drop=drop_dir)
@@ -88,11 +92,11 @@ def enroll(home: Path = typer.Argument(..., help="server home"),
 
 
 def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, poll: float):
-    from modfl.core.rundir import RunDir, load_toml
-    from modfl.session import Assembled, resolve_config
+    """The federation of HOME, started or continued through the one run start (`modfl.session.launch`)."""
+    from modfl.session import launch, resolve_config, with_transport
     from modfl.transports.filedrop.enrolment import load_server_state
     from modfl.transports.filedrop.layout import DropLayout
-    from modfl.transports.filedrop.server import FileDropTransport, publish_config
+    from modfl.transports.filedrop.plugin import DropLink
     info = _home(home)
     st = load_server_state(Path(home) / "state")
     cfg = resolve_config({}, {}, Path(home) / "config.toml")
@@ -100,28 +104,9 @@ def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, 
     if len(names) != cfg["run"]["clients"]:
         raise UserError(f"{len(names)} client(s) enrolled, the federation expects {cfg['run']['clients']}; enrol the "
                         "rest with modfl drop enroll")
-    layout = DropLayout(Path(info["drop"]))
-    publish_config(layout, st, cfg, names)
-    rd = RunDir(Path(home) / "run")
-    fresh = not rd.config.exists()
-    if fresh:
-        rd.checkpoints.mkdir(parents=True, exist_ok=True)
-        rd.write_config(cfg)
-    elif load_toml(rd.config) != load_toml(Path(home) / "config.toml"):
-        raise UserError(f"{rd.config} differs from {home}/config.toml; restore it (the run must keep its config)")
-    samples = {i: st.clients[n].samples for i, n in enumerate(names)}
-
-    def make(template):
-        return FileDropTransport(layout, st, names, template, deadline_s=deadline, quorum=quorum, poll_s=poll,
-                                 once=once, log=lambda m: err.print(escape(m)))
-
-    asm = Assembled(cfg, rd, remote=(make, samples))
-    if fresh:
-        desc = asm.task.describe()
-        if desc:
-            rd.write_json(rd.data, desc)
-    asm.federation.resume()
-    return asm, rd
+    link = DropLink(DropLayout(Path(info["drop"])), st, names, cfg, once=once, log=lambda m: err.print(escape(m)))
+    cfg = with_transport(cfg, "filedrop-serve", deadline_s=deadline or 0.0, quorum=quorum or 0, poll_s=poll)
+    return launch(cfg, at=Path(home) / "run", link=link)
 
 
 @app.command()
@@ -136,16 +121,16 @@ def serve(home: Path = typer.Argument(..., help="server home"),
     from modfl.transports.filedrop.server import DropPending
     if quorum is not None and quorum < 1:
         raise ConfigError("--quorum must be >= 1")
-    asm, rd = _server(home, once, deadline, quorum, poll)
+    asm, run_dir = _server(home, once, deadline, quorum, poll)
     try:
         asm.federation.run()
     except DropPending as p:
         out.print(f"waiting: {escape(str(p))}")
         return
-    summary = finish_run(asm, rd.path)
+    summary = finish_run(asm, run_dir)
     fe = summary.get("final_eval") or {}
     out.print(f"federation finished: {summary['rounds_completed']} rounds, {summary['gb_total']:.4f} GB; "
-              f"run directory {rd.path}" + (f"; overall AP {fe['overall/AP']:.2f}" if "overall/AP" in fe else ""))
+              f"run directory {run_dir}" + (f"; overall AP {fe['overall/AP']:.2f}" if "overall/AP" in fe else ""))
 
 
 @app.command()
@@ -156,6 +141,8 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
                                                "data (simulation on one machine)"),
            state: Optional[Path] = typer.Option(None, help="local state directory (default BUNDLE/state)"),
            device: str = typer.Option("cpu"),
+           threads: int = typer.Option(0, min=0, help="CPU threads for training (0: torch's default; a run that starts "
+                                       "its clients itself passes its own count)"),
            watch: bool = typer.Option(False, help="keep going: look for new work every --poll seconds"),
            poll: float = typer.Option(10.0),
            quiet: bool = typer.Option(False, help="print nothing but errors")) -> None:
@@ -164,6 +151,9 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
     if (data is None) == (shard is None):
         raise ConfigError("give exactly one of --data ROOT (this robot's data) or --shard I/N")
     cd = ClientData(root=data, shard=parse_shard(shard) if shard else None)
+    if threads:
+        from modfl.core.threads import apply_threads
+        apply_threads(threads)
     state_dir = Path(state) if state else Path(bundle) / "state"
     log = (lambda m: None) if quiet else (lambda m: out.print(escape(m)))
     if watch:

@@ -14,13 +14,12 @@ import json
 import os
 import re
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from modfl.core import plugins
+from modfl.core.nodes import ClientData, build_node  # noqa: F401  (ClientData: part of this module's API)
 from modfl.core.rundir import load_tensors, save_tensors
 from modfl.core.transport import ClientNode, PhaseWork
 from modfl.errors import UserError
@@ -36,49 +35,11 @@ _PHASE_DIR = re.compile(r"^p(\d+)$")
 _ROUND_DIR = re.compile(r"^r(\d{4,})$")
 
 
-@dataclass(frozen=True)
-class ClientData:
-    """Where a client's samples come from: `root` (the robot's own GraspNet-format data: all its train scenes are
-    its samples) or `shard` (i, n): the i-th of n partitions of the federation's task data (simulation on one
-    machine, as `modfl train --transport filedrop` does)."""
-    root: str | None = None
-    shard: tuple[int, int] | None = None
-
-
 def parse_shard(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"(\d+)/(\d+)", text.strip())
     if not m or not 0 <= int(m.group(1)) < int(m.group(2)):
         raise UserError(f"--shard {text!r}: give I/N with 0 <= I < N (this client's partition of the task data)")
     return int(m.group(1)), int(m.group(2))
-
-
-def build_node(config: dict, data: ClientData, device: str = "cpu") -> ClientNode:
-    """The client node from the federation's config and the client's own data (what the robot holds)."""
-    from modfl.session import model_hints, _accepts, _knobs
-    run = config["run"]
-    seed = int(run["seed"])
-    torch.manual_seed(seed)                       # the same initial model as the server's (docs/filedrop.md)
-    mspec, model = plugins.build_model(config["model"])
-    model = model.to(device)
-    tspec = plugins.load("tasks", config["task"]["name"])
-    knobs = _knobs(config["task"])
-    hints = model_hints(mspec, model)
-    if hints and _accepts(tspec.factory, "hints"):
-        knobs["hints"] = hints
-    if data.root is not None:
-        if "data_root" not in {p.name for p in tspec.params}:
-            raise UserError(f"task {tspec.name} takes no data root; use --shard I/N")
-        knobs["data_root"] = data.root
-        n, index = 1, 0
-    elif data.shard is not None:
-        index, n = data.shard
-    else:
-        raise UserError("say where this client's data is: --data ROOT (its own) or --shard I/N (a partition)")
-    task = tspec.factory(num_clients=n, seed=seed, **knobs)
-    partition = model.partition()
-    state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
-    return ClientNode(index, task.client_dataset(index), task.collate, task.batch_size, model, partition, state, seed,
-                      lr=run["lr"], device=device)
 
 
 def _events(layout: DropLayout):

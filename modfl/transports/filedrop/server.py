@@ -111,6 +111,10 @@ class FileDropTransport(Transport):
         self.limits = Limits(max_file_bytes=update_bytes + HEADER_SLACK)
         layout.create(self.names)
 
+    def enrolled(self) -> dict[int, int]:
+        """Federation client i's enrolled sample count: its weight, and the most its updates may claim."""
+        return {i: self.st.clients[n].samples for i, n in enumerate(self.names)}
+
     # -- helpers ------------------------------------------------------------------------------------------------------------
     def _fields(self, r: int, p: int, name: str, base: str, body: dict) -> dict:
         return {"federation": self.st.federation, "round": r, "phase": p, "phase_name": name, "sender": SERVER,
