@@ -27,6 +27,7 @@ from modfl.core.statedict import apply_delta
 from modfl.core.strategy import Phase, PhaseResult, Strategy
 from modfl.core.task import Task
 from modfl.core.transport import PhaseWork, Transport
+from modfl.core.vocabulary import Vocabulary
 from modfl.errors import UserError
 
 
@@ -404,6 +405,8 @@ class Federation:
             "final_eval": self.state.last_eval,
             "initial_eval": next((ln for ln in self.metrics_lines if ln.get("type") == "eval" and ln["round"] == -1),
                                  None),
+            # the task's names for its results, so `modfl report` reads them from the run, not from the task's code
+            "vocabulary": vocabulary.to_json() if (vocabulary := Vocabulary.of(self.task)) else None,
         }
 
     def save_final(self) -> None:

@@ -9,6 +9,7 @@ registry to modfl's own distribution (third-party plugins are not even listed).
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 import traceback
@@ -17,6 +18,7 @@ from importlib import metadata
 from typing import Any, Callable
 
 from modfl.core.params import Configurable, Param
+from modfl.core.vocabulary import Vocabulary
 from modfl.errors import PluginError
 
 GROUPS = {
@@ -86,9 +88,26 @@ class TaskSpec:
     #: precheck(**knobs) raises a UserError for what the task can tell is wrong from its knobs alone (e.g. a data
     #: root that lacks files); called before the run directory is made and before any data is generated or read
     precheck: Callable[..., None] | None = None
+    #: the task's vocabulary (`modfl.core.vocabulary`): its evaluation splits in table order, its headline metric and
+    #: the split that ranks methods (None: the last split). Not given: read from the `config` class (or a factory
+    #: that is a class), i.e. the Task's own `splits`, `primary_metric` and `summary_split` attributes. Reports read
+    #: it from a run's summary.json; this is their fallback for runs that have none (unfinished, or older).
+    splits: tuple[str, ...] = ()
+    primary_metric: str = ""
+    summary_split: str | None = None
 
     def __post_init__(self):
         _derive_params(self)
+        source = self.config or self.factory
+        declared = Vocabulary.of(source) if isinstance(source, type) and not self.primary_metric else None
+        if declared is not None:
+            object.__setattr__(self, "splits", self.splits or declared.splits)
+            object.__setattr__(self, "primary_metric", declared.metric)
+            object.__setattr__(self, "summary_split", self.summary_split or declared.summary_split)
+
+    def vocabulary(self) -> Vocabulary | None:
+        """The names generic layers show for this task's results; None when it declares no headline metric."""
+        return Vocabulary.of(self)
 
 
 @dataclass(frozen=True)
@@ -238,6 +257,25 @@ def inspect_all() -> list[PluginInfo]:
             rows.append(info)
         rows.extend(shadowed)
     return rows
+
+
+def run_vocabulary(summary: dict | None, config: dict) -> Vocabulary | None:
+    """A run's vocabulary: the one its summary.json recorded, else the one the `TaskSpec` of the task its config
+    names declares (loading that spec imports the plugin's module); None when neither is known here."""
+    recorded = Vocabulary.from_json((summary or {}).get("vocabulary"))
+    name = (config.get("task") or {}).get("name")
+    if recorded is not None or not isinstance(name, str) or not name:
+        return recorded
+    return _declared_vocabulary(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _declared_vocabulary(name: str) -> Vocabulary | None:
+    # cached: a suite's runs name one task, and one that is not installed is looked up once, not once per run
+    try:
+        return load("tasks", name).vocabulary()
+    except PluginError:
+        return None
 
 
 def build_model(model_config: dict):

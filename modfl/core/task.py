@@ -26,9 +26,12 @@ class FLModel(Protocol):
 class Task(ABC):
     """Data and evaluation of one learning problem, already partitioned into clients."""
 
-    #: evaluation splits this task knows, and the metric that summarises a split (higher is better)
+    #: the task's vocabulary (modfl.core.vocabulary): the evaluation splits it knows, in the order tables show them;
+    #: the metric that summarises a split (higher is better); and the split whose metric ranks methods - an
+    #: aggregate entry `evaluate_splits` adds after the splits, or one of them (None: the last split)
     splits: tuple[str, ...] = ("test",)
     primary_metric: str = "score"
+    summary_split: str | None = None
     batch_size: int = 1
 
     @abstractmethod
@@ -47,7 +50,7 @@ class Task(ABC):
         """Metrics of `model` on `split`; must include `primary_metric`."""
 
     def evaluate_splits(self, model: nn.Module, splits: Sequence[str]) -> dict[str, dict[str, float]]:
-        """Metrics per split; a task may add aggregate entries (e.g. GPD's `overall`)."""
+        """Metrics per split; a task may add aggregate entries (its `summary_split`, e.g. a mean over the splits)."""
         return {s: self.evaluate(model, s) for s in splits}
 
     def describe(self) -> dict[str, Any]:

@@ -59,6 +59,7 @@ class PhaseSeededFrames:
 class GPDTask(Task, Configurable):
     splits = EVAL_SPLITS
     primary_metric = "AP"
+    summary_split = "overall"      # pooled over the splits (evaluate_splits); the paper's "Overall" column
     config_where = "task gpd"
     # the task's parameters, declared once: flags, config keys and validation derive from these knobs
     data_root = Knob(str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)")
@@ -162,7 +163,7 @@ class GPDTask(Task, Configurable):
         if present:
             # pooled over every frame scored, as graspnetAPI's eval_all and `modfl eval` do (with equal frame counts
             # per split this is the mean of the split APs)
-            out["overall"] = self._metrics(np.concatenate(present))
+            out[self.summary_split] = self._metrics(np.concatenate(present))
         return out
 
 

@@ -20,6 +20,7 @@ def check_task(task: Task, model: nn.Module, seed: int = 0) -> None:
     """Check a Task instance with a model that serves it.
 
     Finds: no clients or empty client datasets; a batch_size below 1; splits that are not a non-empty tuple of names;
+    a summary_split that is neither None nor a name;
     evaluate() results that lack the primary metric, are not finite numbers, differ between two calls under the same
     seed (the federation seeds evaluation per round, so results must depend on nothing else), or change the model.
     """
@@ -33,10 +34,7 @@ def check_task(task: Task, model: nn.Module, seed: int = 0) -> None:
         f.add(f"client(s) {short(empty)} have no samples; every client needs at least one (|D_c| weighs its update)")
     if not isinstance(task.batch_size, int) or task.batch_size < 1:
         f.add(f"batch_size is {task.batch_size!r}; it must be a positive int")
-    splits = task.splits
-    if not isinstance(splits, tuple) or not splits or not all(isinstance(s, str) and s for s in splits):
-        f.add(f"splits is {splits!r}; it must be a non-empty tuple of split names")
-        f.raise_if_any()
+    splits = _check_vocabulary(task, f)
     before = clone_state(model.state_dict())
     model.eval()
     for split in splits:
@@ -73,6 +71,18 @@ def check_task(task: Task, model: nn.Module, seed: int = 0) -> None:
         f.add("evaluate() changed the model's state; evaluation must not train or update buffers")
         model.load_state_dict(before)
     f.raise_if_any()
+
+
+def _check_vocabulary(task: Task, f: Findings) -> tuple[str, ...]:
+    """The task's splits (raising when they are unusable) and its summary split."""
+    splits = task.splits
+    if not isinstance(splits, tuple) or not splits or not all(isinstance(s, str) and s for s in splits):
+        f.add(f"splits is {splits!r}; it must be a non-empty tuple of split names")
+        f.raise_if_any()
+    summary = getattr(task, "summary_split", None)
+    if summary is not None and not (isinstance(summary, str) and summary):
+        f.add(f"summary_split is {summary!r}; it must be None or the name of the split that ranks methods")
+    return splits
 
 
 def check_task_reproducible(factory: Callable[..., Task], num_clients: int = 3, seed: int = 0,

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from modfl.core.plugins import load
+from modfl.core.vocabulary import Vocabulary
 from modfl.strategies.adaptive import Adaptive
 from modfl.strategies.fedavg import FedAvg
 from modfl.strategies.static import StaticModules
@@ -93,6 +94,8 @@ def test_evaluator_rewards_a_good_policy_and_not_a_bad_one():
 def test_passes_the_modfl_model_and_task_contracts():
     check_model_plugin(MODEL, TASK, task_knobs=SMALL)
     assert build("tiny").partition().names == MODULES
+    # the spec names the task's vocabulary (reports of unfinished runs read it) as the task does
+    assert TASK.vocabulary() == Vocabulary.of(ReachTask(2, 0, **SMALL)) == Vocabulary(("test",), "success", None)
 
 
 @pytest.mark.parametrize("make", [lambda: StaticModules(modules="45"), lambda: Adaptive(zeta=2),

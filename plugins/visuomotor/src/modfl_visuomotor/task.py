@@ -101,6 +101,9 @@ PLUGIN = TaskSpec(
     name="reach",
     description="visuomotor reach-and-grasp by imitation, one robot per client with its own camera (example plugin)",
     factory=build,
+    # the task's vocabulary for reports of runs that recorded none (unfinished ones); the class declares it once
+    splits=ReachTask.splits,
+    primary_metric=ReachTask.primary_metric,
     params=(
         Param("samples_per_client", int, 64, "demonstration samples per robot", min=1),
         Param("image_size", int, 16, "camera image side in pixels", min=8),
