@@ -48,9 +48,21 @@ class StrategySpec:
     #: parses a paper-style method label ("t2", "a3", "m35") into this strategy's parameters, or None if it is not
     #: one of this strategy's labels (`modfl cost` and experiment suites use it)
     parse_label: Callable[[str], dict | None] | None = None
+    #: the paper labels this strategy contributes to `modfl cost`'s default method list, in the order shown; each must
+    #: be this strategy's name or parse with `parse_label`. () contributes none (the strategy is still estimated when
+    #: named with --strategy)
+    labels: tuple[str, ...] = ()
+    #: where `labels` sit in that list: strategies in ascending rank, ties by name (built-ins: iso 10, fedavg 20,
+    #: fedlama 30, static 40, adaptive 50, the order of the paper's Table I)
+    rank: int = 100
 
     def __post_init__(self):
         _derive_params(self)
+        unread = [lb for lb in self.labels
+                  if lb != self.name and (self.parse_label is None or self.parse_label(lb) is None)]
+        if unread:
+            raise TypeError(f"StrategySpec {self.name!r}: labels {', '.join(unread)} are neither its name nor read by "
+                            "its parse_label")
 
 
 @dataclass(frozen=True)

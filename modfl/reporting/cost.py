@@ -1,7 +1,8 @@
 """`modfl cost`: a dry-run communication estimate per method from a model's partition and the strategies' formulas.
 
 Method names follow the paper: iso, t<tau> (FedAvg), m<digits> (static module set), a<zeta> (adaptive), or any strategy
-plugin name with its defaults.
+plugin name with its defaults. Without methods, every installed strategy contributes the labels its spec lists
+(`StrategySpec.labels`), strategies in ascending `StrategySpec.rank`, ties by name.
 """
 
 from __future__ import annotations
@@ -15,7 +16,19 @@ from modfl.core.plan import build_context
 from modfl.core.runparams import DEFAULT_MODEL, check_preset
 from modfl.errors import ConfigError, UserError
 
-PAPER_METHODS = ("iso", "t1", "t2", "fedlama", "m1", "m14", "m35", "m45", "m135", "m235", "m245", "m2345", "a3", "a2")
+
+
+def default_methods() -> list[str]:
+    """The labels `modfl cost` estimates when none are named: each installed strategy's `labels`, strategies in
+    ascending `rank` then by name (a strategy that fails to load contributes none; `modfl plugins` reports it)."""
+    specs = []
+    for name in plugins.names("strategies"):
+        try:
+            specs.append(plugins.load("strategies", name))
+        except UserError:
+            continue
+    specs.sort(key=lambda spec: (spec.rank, spec.name))
+    return list(dict.fromkeys(label for spec in specs for label in spec.labels))
 
 
 def method_strategy(method: str):
@@ -69,7 +82,7 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
     gets those its strategy declares, and an option no method's strategy declares is an error."""
     ctx = context_for(model_name, preset, clients, rounds, seed)
     explicit = bool(methods)
-    methods = list(methods) if methods else list(PAPER_METHODS)
+    methods = list(methods) if methods else default_methods()
     options = dict(options or {})
     used: set[str] = set()
     rows = []

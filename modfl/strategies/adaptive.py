@@ -67,4 +67,6 @@ PLUGIN = StrategySpec(
     description="two-phase module-wise FL, phase 2 on the top-zeta modules by cosine similarity (the paper's a2, a3)",
     factory=Adaptive,
     parse_label=parse_label,
+    labels=("a3", "a2"),
+    rank=50,
 )

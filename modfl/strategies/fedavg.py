@@ -52,4 +52,6 @@ PLUGIN = StrategySpec(
     description="FedAvg: full model every round, tau local epochs (the paper's t1, t2)",
     factory=FedAvg,
     parse_label=parse_label,
+    labels=("t1", "t2"),
+    rank=20,
 )

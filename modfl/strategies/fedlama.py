@@ -370,4 +370,6 @@ PLUGIN = StrategySpec(
     description="FedLAMA: layer-wise aggregation intervals tau' or phi*tau' from the layers' discrepancy (Lee et al.)",
     factory=FedLAMA,
     parse_label=lambda label: {} if label == "fedlama" else None,
+    labels=("fedlama",),
+    rank=30,
 )

@@ -37,4 +37,6 @@ PLUGIN = StrategySpec(
     description="isolated training: each client alone, no communication (the paper's iso)",
     factory=Isolated,
     parse_label=lambda label: {} if label == "iso" else None,
+    labels=("iso",),
+    rank=10,
 )

@@ -52,4 +52,6 @@ PLUGIN = StrategySpec(
     description="two-phase module-wise FL with a fixed phase-2 module set (the paper's m-methods, e.g. m35)",
     factory=StaticModules,
     parse_label=parse_label,
+    labels=("m1", "m14", "m35", "m45", "m135", "m235", "m245", "m2345"),   # the paper's Table I
+    rank=40,
 )
