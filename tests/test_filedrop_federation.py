@@ -188,12 +188,15 @@ def test_drop_cli_federation_equals_memory_and_status_shows_it(tmp_path, memory_
     for name in fed.names:
         out = ok(fed.client(name))
         assert "trained 1 phase(s), applied 1 broadcast(s)" in out
-    assert "federation finished: 2 rounds" in ok(fed.serve())
+    finished = ok(fed.serve())
+    assert "federation finished: 2 rounds" in finished
+    assert "; test accuracy " in finished and " AP " not in finished       # the toy task's headline, in its words
     assert_same_run(fed.run, memory_run("fedavg"))
     for f in ("config.toml", "metrics.jsonl", "summary.json", "checkpoints/latest.json"):
         assert (fed.run / f).is_file(), f
     status = fed.status()
     assert "2 of 2 round(s) complete, finished" in status
+    assert "latest score (after round 1): test accuracy " in status
     assert sum(ln.count("accepted") for ln in status.splitlines()) == 4
     # a finished federation is finished: another server step changes nothing, a client step has nothing to do
     shutil.copyfile(fed.run / "final.safetensors", tmp_path / "before.safetensors")

@@ -145,7 +145,7 @@ def serve(home: Path = typer.Argument(..., help="server home"),
     summary = finish_run(asm, rd.path)
     fe = summary.get("final_eval") or {}
     out.print(f"federation finished: {summary['rounds_completed']} rounds, {summary['gb_total']:.4f} GB; "
-              f"run directory {rd.path}" + (f"; overall AP {fe['overall/AP']:.2f}" if "overall/AP" in fe else ""))
+              f"run directory {rd.path}" + (f"; {h[0]} {h[1]:.2f}" if (h := _headline(summary, fe)) else ""))
 
 
 @app.command()
@@ -241,6 +241,33 @@ def _evaluation_row(layout, st, r: int, done: int, rounds: int, finished: bool) 
     return (r, "eval", "evaluate", "complete" if complete else "open", cells)
 
 
+def _headline(summary: dict, eval_line: dict) -> tuple[str, float] | None:
+    """("<split> <metric>", value) of an evaluation in the task's vocabulary, as the run's summary records it."""
+    from modfl.core.vocabulary import Vocabulary
+    vocab = Vocabulary.from_json(summary.get("vocabulary"))
+    return vocab.headline(eval_line) if vocab is not None else None
+
+
+def _latest_score(run: Path) -> str | None:
+    """The headline of the run's latest evaluation in the task's vocabulary (`plugins.run_vocabulary`: the one the
+    run recorded, else the task's spec); None before the first evaluation or when the task's names are unknown."""
+    from modfl.core.plugins import run_vocabulary
+    from modfl.core.rundir import RunDir, load_toml, read_json
+    rd = RunDir(run)
+    if not rd.config.is_file():
+        return None
+    try:
+        evals = [ln for ln in rd.read_metrics() if ln.get("type") == "eval"]
+        vocab = run_vocabulary(read_json(rd.summary) if rd.summary.is_file() else None, load_toml(rd.config))
+    except UserError as e:
+        return f"run directory unreadable: {e}"
+    head = vocab.headline(evals[-1]) if evals and vocab is not None else None
+    if head is None:
+        return None
+    when = "before training" if evals[-1]["round"] < 0 else f"after round {evals[-1]['round']}"
+    return f"latest score ({when}): {head[0]} {head[1]:.4g}"
+
+
 @app.command()
 def status(home: Path = typer.Argument(..., help="server home")) -> None:
     """Round and phase in progress, who submitted, who is late, and what was quarantined and why."""
@@ -257,6 +284,9 @@ def status(home: Path = typer.Argument(..., help="server home")) -> None:
     finished = (Path(home) / "run" / "summary.json").exists()
     out.print(f"federation {st.federation}: {done} of {rounds} round(s) complete" + (", finished" if finished else "")
               + f"; drop {layout.root}")
+    score = _latest_score(Path(home) / "run")
+    if score:
+        out.print(escape(score), highlight=False)
     rows = _phase_rows(Path(home), layout, st, done, int(rounds), finished)
     if rows:
         t = Table(title="phases and evaluation requests (latest last)")
