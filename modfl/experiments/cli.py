@@ -104,7 +104,7 @@ def report(
                                            "(default <SUITE_DIR>/report, or ./report for several paths)"),
     budget_gb: Optional[float] = typer.Option(None, "--budget-gb", help="compare methods at this communication "
                                               "(default: the largest budget every communicating method reached)"),
-    metric: Optional[str] = typer.Option(None, "--metric", help="metric to report (default AP, or the task's)"),
+    metric: Optional[str] = typer.Option(None, "--metric", help="metric to report (default: the task's headline metric)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="write the PNG plots"),
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
 ) -> None:
@@ -134,7 +134,7 @@ def report(
     if as_json:
         import sys
         sys.stdout.write(json.dumps({
-            "metric": rep.metric, "splits": rep.splits, "budget_gb": None if rep.budget_bytes is None
+            "metric": rep.metric, "splits": rep.splits, "headline_split": rep.headline_split, "budget_gb": None if rep.budget_bytes is None
             else rep.budget_bytes / 1e9, "verdict": rep.verdict,
             "rows": [{"method": r.method, "seeds": r.seeds, "unfinished": r.unfinished,
                       "splits": {s: {"mean": m, "std": sd} for s, (m, sd) in r.splits.items()},
@@ -157,5 +157,5 @@ def report(
 
 EXPERIMENT = CommandSpec(name="experiment", description="Run a suite of methods x seeds, resumable (docs/experiments.md)",
                          command=experiment)
-REPORT = CommandSpec(name="report", description="Table I, AP at equal communication and plots of runs or a suite",
-                     command=report)
+REPORT = CommandSpec(name="report", description="Table I, the task's metric at equal communication and plots of runs "
+                     "or a suite", command=report)

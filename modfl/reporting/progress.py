@@ -30,7 +30,7 @@ def fmt_bytes(n: float) -> str:
 
 
 def fmt_value(v: float) -> str:
-    """Counts as integers, everything else with four significant digits (AP in percent, accuracies, losses)."""
+    """Counts as integers, everything else with four significant digits (percentages, rates, losses)."""
     if isinstance(v, float) and v.is_integer() and abs(v) >= 1:
         return str(int(v))
     return f"{v:.4g}"
@@ -204,7 +204,7 @@ class RunDisplay:
 
 
 def summary_table(final: dict | None, initial: dict | None = None) -> Table | None:
-    """Rows: the splits (the task's order, `overall` last as reported); columns: their metrics.
+    """Rows: the splits in the order the task reported them (an aggregate entry it adds, last); columns: their metrics.
 
     A cell reads "before training → final" when the run has an initial evaluation and the value changed, else one
     value (a frame count does not change). Clients' spread (`*_std`, strategies that evaluate each client's model)

@@ -2,14 +2,16 @@
 
 Table I layout: one row per method; per evaluation split the final metric as mean ± std over seeds (sample standard
 deviation, n - 1; one seed has no spread), the communication in GB (10^9 bytes, from the ledger's total) and the
-computation cost (cumulative local-training seconds per client, mean over clients, then over seeds).
+computation cost (cumulative local-training seconds per client, mean over clients, then over seeds). The splits, their
+order, the metric and the split that ranks methods (the headline split) are the task's (`modfl.core.vocabulary`,
+read from the runs by `runload.runs_vocabulary`); `--metric` picks another of the task's metrics.
 
 Equal communication: a run's metric is a function of the bytes it has moved, known at its evaluations (each eval line
 carries `bytes_cum`). Between two evaluations it is interpolated linearly in cumulative bytes; past its last
 evaluation a run holds its final model, so a run that finished below the budget scores its final value there. The
 default budget is the largest one every communicating method reached: the minimum over those runs of their last
 evaluation's bytes (methods that send nothing, like iso, do not lower it). The winner is the method with the highest
-mean at the budget; its lead is "within the spread" when the ±1 std intervals of the winner and the runner-up overlap
+mean of the headline split's metric at the budget; its lead is "within the spread" when the ±1 std intervals of the winner and the runner-up overlap
 (gap < std_winner + std_runner_up).
 """
 
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from modfl.errors import UserError
-from modfl.reporting.runload import RunRecord
+from modfl.reporting.runload import RunRecord, runs_vocabulary
 
 GB = 1e9
 
@@ -120,7 +122,7 @@ def default_budget(groups: dict[str, list[RunRecord]], key: str) -> float | None
 class Report:
     metric: str
     splits: list[str]
-    overall: str
+    headline_split: str         # the split whose metric ranks methods (the budget column, the verdict, the plot)
     rows: list[MethodRow]
     budget_bytes: float | None
     budget_is_default: bool
@@ -132,17 +134,20 @@ def build_report(runs: Sequence[RunRecord], *, budget_gb: float | None = None, m
     if not runs:
         raise UserError("no runs to report on")
     groups = group_by_method(runs, order)
-    splits, metric = runs[0].splits_and_metric(metric)
+    vocab = runs_vocabulary(list(runs))
+    splits, metric = runs[0].splits_and_metric(metric, vocab)
     for r in runs[1:]:
-        s2, _ = r.splits_and_metric(metric)
+        s2, _ = r.splits_and_metric(metric, vocab)
         for s in s2:
             if s not in splits:
                 splits.append(s)
     if not splits:
         raise UserError(f"no evaluation with metric {metric!r} in {runs[0].path}/metrics.jsonl; "
                         "run with --eval-every >= 0 so the run is evaluated, or name the metric with --metric")
-    overall = "overall" if "overall" in splits else splits[-1]
-    okey = f"{overall}/{metric}"
+    if vocab is not None:
+        splits = vocab.order(splits)
+    headline = (vocab.headline_split(splits) if vocab is not None else None) or splits[-1]
+    okey = f"{headline}/{metric}"
     if budget_gb is not None:
         if budget_gb < 0:
             raise UserError(f"--budget-gb must be >= 0, not {budget_gb}")
@@ -162,11 +167,11 @@ def build_report(runs: Sequence[RunRecord], *, budget_gb: float | None = None, m
             row.at_budget_values = vals
             row.at_budget = mean_std([v for v in vals if v == v])
         rows.append(row)
-    verdict = _verdict(rows, budget, is_default, overall, metric)
-    return Report(metric, splits, overall, rows, budget, is_default, verdict)
+    verdict = _verdict(rows, budget, is_default, headline, metric)
+    return Report(metric, splits, headline, rows, budget, is_default, verdict)
 
 
-def _verdict(rows: list[MethodRow], budget: float | None, is_default: bool, overall: str, metric: str) -> str:
+def _verdict(rows: list[MethodRow], budget: float | None, is_default: bool, headline: str, metric: str) -> str:
     if budget is None:
         return "no communicating method was evaluated, so there is no common budget"
     ranked = sorted((r for r in rows if r.at_budget and r.at_budget[0] == r.at_budget[0]),
@@ -177,7 +182,7 @@ def _verdict(rows: list[MethodRow], budget: float | None, is_default: bool, over
         return f"at {where}: no method has an evaluation to interpolate"
     w = ranked[0]
     wm, ws = w.at_budget
-    lead = f"at {where}, {w.method} leads with {overall} {metric} {fmt_ms(wm, ws)} over {len(w.seeds)} seed(s)"
+    lead = f"at {where}, {w.method} leads with {headline} {metric} {fmt_ms(wm, ws)} over {len(w.seeds)} seed(s)"
     if len(ranked) == 1:
         return lead
     r2 = ranked[1]
@@ -195,7 +200,7 @@ def _verdict(rows: list[MethodRow], budget: float | None, is_default: bool, over
 def headers(rep: Report) -> list[str]:
     h = ["method", "seeds"] + [f"{s.capitalize()} {rep.metric}" for s in rep.splits] + ["comm. GB", "comp. s"]
     if rep.budget_bytes is not None:
-        h.append(f"{rep.overall} {rep.metric} @ {rep.budget_bytes / GB:.4g} GB")
+        h.append(f"{rep.headline_split} {rep.metric} @ {rep.budget_bytes / GB:.4g} GB")
     return h
 
 
@@ -229,7 +234,7 @@ def to_csv(rep: Report) -> str:
     for s in rep.splits:
         cols += [f"{s}_{rep.metric}_mean", f"{s}_{rep.metric}_std"]
     cols += ["gb_mean", "gb_std", "compute_s_mean", "compute_s_std", "budget_gb",
-             f"{rep.overall}_{rep.metric}_at_budget_mean", f"{rep.overall}_{rep.metric}_at_budget_std"]
+             f"{rep.headline_split}_{rep.metric}_at_budget_mean", f"{rep.headline_split}_{rep.metric}_at_budget_std"]
     w.writerow(cols)
     for r in rep.rows:
         row = [r.method, " ".join(str(s) for s in r.seeds), r.unfinished]
@@ -247,8 +252,8 @@ def per_run_csv(runs: Sequence[RunRecord], rep: Report) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["method", "seed", "finished", "run_dir"] + [f"{s}_{rep.metric}" for s in rep.splits]
-               + ["gb", "compute_s_mean", f"{rep.overall}_{rep.metric}_at_budget"])
-    okey = f"{rep.overall}/{rep.metric}"
+               + ["gb", "compute_s_mean", f"{rep.headline_split}_{rep.metric}_at_budget"])
+    okey = f"{rep.headline_split}/{rep.metric}"
     for r in sorted(runs, key=lambda r: (r.method, r.seed)):
         w.writerow([r.method, r.seed, int(r.finished), str(r.path)]
                    + [_num(_final(r, f"{s}/{rep.metric}")) for s in rep.splits]

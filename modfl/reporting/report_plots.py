@@ -30,7 +30,7 @@ def _modules(runs: list[RunRecord]) -> list[str]:
 
 
 def plot_metric_vs_comm(groups: dict[str, list[RunRecord]], rep: Report, path: Path) -> Path:
-    key = f"{rep.overall}/{rep.metric}"
+    key = f"{rep.headline_split}/{rep.metric}"
     col = _colors(list(groups))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m, rs in groups.items():
@@ -46,8 +46,8 @@ def plot_metric_vs_comm(groups: dict[str, list[RunRecord]], rep: Report, path: P
         ax.axvline(rep.budget_bytes / GB, color="grey", linestyle="--", linewidth=1,
                    label=f"budget {rep.budget_bytes / GB:.4g} GB")
     ax.set_xlabel("cumulative communication (GB)")
-    ax.set_ylabel(f"{rep.overall} {rep.metric}")
-    ax.set_title(f"{rep.overall} {rep.metric} vs communication (one line per seed)")
+    ax.set_ylabel(f"{rep.headline_split} {rep.metric}")
+    ax.set_title(f"{rep.headline_split} {rep.metric} vs communication (one line per seed)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -4,6 +4,11 @@ A run directory (`modfl/core/rundir.py`) holds `config.toml`, `metrics.jsonl` (o
 evaluation), `summary.json` (written when `modfl train` finishes), `ledger.csv` and checkpoints. Everything the
 experiment runner and `modfl report` need from it goes through `load_run`, so a rename in the federation loop's output
 is fixed here and nowhere else.
+
+Split and metric names are the task's (`modfl.core.vocabulary`): a finished run records its task's vocabulary in
+`summary.json`, read without importing the task; a run without one (unfinished, or written before it was recorded)
+takes the vocabulary of the task its config names from that task's `TaskSpec`; and a run whose task is not installed
+shows its splits in the order its metrics file reports them, with the first metric reported as the headline.
 """
 
 from __future__ import annotations
@@ -14,11 +19,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from modfl.core.plugins import run_vocabulary
+from modfl.core.vocabulary import Vocabulary
 from modfl.errors import UserError
 
-# the evaluation splits of the GPD task, in the paper's column order; other tasks' splits follow in file order
-PREFERRED_SPLITS = ("seen", "similar", "novel", "overall")
-PREFERRED_METRICS = ("AP", "accuracy")
 _SEED_DIR = re.compile(r"seed(\d+)")
 STAGING = ".staging"   # prefix of the folders where the experiment runner lets `modfl train` create a run
 
@@ -68,14 +72,27 @@ class RunRecord:
                     best.append(m)
         return best
 
-    def splits_and_metric(self, metric: str | None = None) -> tuple[list[str], str]:
+    @property
+    def recorded_vocabulary(self) -> Vocabulary | None:
+        """The task's vocabulary as the run recorded it in summary.json (None: unfinished, or an older run)."""
+        return Vocabulary.from_json((self.summary or {}).get("vocabulary"))
+
+    @property
+    def vocabulary(self) -> Vocabulary | None:
+        """The recorded vocabulary, else that of the task the config names (None when that task is unknown here)."""
+        return run_vocabulary(self.summary, self.config)
+
+    def splits_and_metric(self, metric: str | None = None,
+                          vocabulary: Vocabulary | None = None) -> tuple[list[str], str]:
+        """The run's evaluated splits with `metric` (default: the vocabulary's headline metric when the run reports
+        it, else the first metric it reports), in the vocabulary's order (default: this run's)."""
+        vocab = vocabulary or self.vocabulary or Vocabulary()
         keys = [k for e in self.evals for k in e.values if "/" in k and not k.endswith("_std")]
         metrics = list(dict.fromkeys(k.split("/", 1)[1] for k in keys))
         if metric is None:
-            metric = next((m for m in PREFERRED_METRICS if m in metrics), metrics[0] if metrics else "")
-        splits = list(dict.fromkeys(k.split("/", 1)[0] for k in keys if k.split("/", 1)[1] == metric))
-        splits.sort(key=lambda s: (PREFERRED_SPLITS.index(s) if s in PREFERRED_SPLITS else len(PREFERRED_SPLITS)))
-        return splits, metric
+            metric = vocab.metric if vocab.metric in metrics else (metrics[0] if metrics else "")
+        splits = [k.split("/", 1)[0] for k in keys if k.split("/", 1)[1] == metric]
+        return vocab.order(splits), metric
 
     @property
     def compute_s_mean(self) -> float:
@@ -94,6 +111,12 @@ class RunRecord:
     @property
     def wall_s(self) -> float | None:
         return None if self.summary is None else self.summary.get("wall_s")
+
+
+def runs_vocabulary(runs: list[RunRecord]) -> Vocabulary | None:
+    """The vocabulary of a set of runs of one task: the first one recorded, else the first run's task's."""
+    recorded = next((v for r in runs if (v := r.recorded_vocabulary) is not None), None)
+    return recorded or next((v for r in runs if (v := r.vocabulary) is not None), None)
 
 
 def _read_json(path: Path) -> dict | None:
