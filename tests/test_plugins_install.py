@@ -145,3 +145,50 @@ def test_module_wise_builtins_train_the_plugin_model_unchanged(installed, tmp_pa
             "vision", "proprio", "fusion", "motion_head", "gripper_head"} for p in lines
             if p["type"] == "phase" and p["phase"] == "full")
     assert _ledger_total(run_dir) == summary["bytes_total"]
+
+
+REACH_SUITE = """
+name = "reach"
+seeds = [0]
+methods = ["t1", "a2"]
+[run]
+clients = 2
+rounds = 1
+eval_every = 1
+[model]
+name = "visuomotor"
+preset = "tiny"
+[task]
+samples_per_client = 8
+test_samples = 16
+episodes = 2
+horizon = 2
+"""
+
+
+@pytest.mark.slow
+def test_a_visuomotor_suite_is_reported_in_its_tasks_words(installed, tmp_path):
+    """`modfl experiment` then `modfl report` on the plugin's task: its metric (success) and split (test) head the
+    table, the CSVs and the JSON; no grasp word appears (issue 23: the task owns its vocabulary)."""
+    suite, out = tmp_path / "reach.toml", tmp_path / "out"
+    suite.write_text(REACH_SUITE)
+    ran = modfl("experiment", str(suite), "--out", str(out), timeout=900)
+    assert ran.returncode == 0, ran.stdout[-2000:] + ran.stderr[-2000:]
+    for m in ("t1", "a2"):
+        summary = json.loads((out / m / "seed0" / "summary.json").read_text())
+        assert summary["vocabulary"] == {"splits": ["test"], "metric": "success", "summary_split": None}
+    rep = modfl("report", str(out), "--json")
+    assert rep.returncode == 0, rep.stderr
+    data = json.loads(rep.stdout)
+    assert data["metric"] == "success" and data["splits"] == ["test"] and data["headline_split"] == "test"
+    assert [r["method"] for r in data["rows"]] == ["t1", "a2"] and list(data["rows"][0]["splits"]) == ["test"]
+    shown = modfl("report", str(out), "--no-plots")
+    assert shown.returncode == 0, shown.stderr
+    assert "Test success" in shown.stdout and "test success @" in shown.stdout
+    files = {name: (out / "report" / name).read_text() for name in ("table.md", "table.csv", "runs.csv")}
+    head = files["table.md"].splitlines()[0]
+    assert head.startswith("| method | seeds | Test success | comm. GB | comp. s | test success @ "), head
+    assert files["table.csv"].splitlines()[0].split(",")[3:5] == ["test_success_mean", "test_success_std"]
+    assert "test_success_at_budget" in files["runs.csv"].splitlines()[0]
+    for text in (shown.stdout, rep.stdout, *files.values()):
+        assert "AP" not in text and "overall" not in text.lower()
