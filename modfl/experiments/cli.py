@@ -23,34 +23,8 @@ out = Console()
 err = Console(stderr=True)
 
 
-def experiment(
-    suite_file: Path = typer.Argument(..., help="suite TOML (suites/cpu.toml, suites/paper.toml, or your own)"),
-    out_dir: Optional[Path] = typer.Option(None, "--out", help="suite output directory (default runs/suite-<name>)"),
-    only: Optional[list[str]] = typer.Option(None, "--only", help="run only these methods (repeatable, or comma-separated)"),
-    seeds: Optional[str] = typer.Option(None, "--seeds", help="run only these of the suite's seeds, e.g. 0,1"),
-    sets: Optional[list[str]] = typer.Option(None, "--set", help="override every run's config: SECTION.KEY=VALUE "
-                                             "(TOML value; repeatable), e.g. --set run.rounds=1"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="show the plan and each run's state; train nothing"),
-    jobs: int = typer.Option(1, "--jobs", min=1, help="runs trained at the same time (each gets cores / jobs threads)"),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads per run (default cores / jobs)"),
-) -> None:
-    """Train every (method, seed) of a suite, one `modfl train` process per run; finished runs are skipped, crashed
-    ones resumed. Rerun the same command to continue an interrupted suite."""
-    from modfl.experiments.runner import classify, execute, fmt_duration, train_command, validate_configs, \
-        write_suite_files
-    from modfl.experiments.suite import load_suite
-
-    suite = load_suite(suite_file)
-    out_dir = out_dir or Path("runs") / f"suite-{suite.name}"
-    only_list = [o.strip() for item in only or [] for o in item.split(",") if o.strip()]
-    try:
-        seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
-    except ValueError:
-        raise UserError(f"--seeds {seeds!r}: give integers separated by commas, e.g. --seeds 0,1") from None
-    runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None, seed_list)
-    write_suite_files(suite, out_dir, runs)
-    validate_configs(runs)
-    statuses = [classify(r) for r in runs]
+def _plan_table(suite, statuses, out_dir: Path) -> Table:
+    """The suite's plan: one row per (method, seed) with its strategy, rounds and state."""
     t = Table(title=f"suite {suite.name}: {len(suite.methods)} methods x {len(suite.seeds)} seeds -> {out_dir}")
     for c in ("method", "seed", "strategy", "rounds", "state", "detail"):
         t.add_column(c)
@@ -59,15 +33,12 @@ def experiment(
         params = " ".join(f"{k}={v}" for k, v in r.config["strategy"].items() if k != "name")
         t.add_row(escape(r.method), str(r.seed), escape(f"{r.config['strategy']['name']} {params}".strip()),
                   str(r.config["run"].get("rounds", "default")), st.state, escape(st.detail))
-    out.print(t)
-    bad = [st for st in statuses if st.state == "mismatch"]
-    if bad:
-        raise UserError(bad[0].detail)
-    if dry_run:
-        for st in statuses:
-            if st.state != "done":
-                out.print(escape(" ".join(train_command(st))), highlight=False, soft_wrap=True)
-        return
+    return t
+
+
+def _execute_with_progress(suite, statuses, jobs: int, threads: Optional[int]):
+    """Train what is not done, with a progress bar; Ctrl-C / SIGTERM leave a suite the same command continues."""
+    from modfl.experiments.runner import execute, fmt_duration
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("rounds"),
                   TimeElapsedColumn(), TextColumn("{task.fields[eta]}"), console=err, transient=False) as bar:
         total = sum(int(st.run.config["run"].get("rounds") or 0) for st in statuses)
@@ -87,6 +58,47 @@ def experiment(
             err.print(f"{'terminated' if term else 'interrupted'}; rerun the same command to continue the suite "
                       "(finished runs are kept, the others resume from their last round)")
             raise typer.Exit(143 if term else 130)
+    return outcomes
+
+
+def experiment(
+    suite_file: Path = typer.Argument(..., help="suite TOML (suites/cpu.toml, suites/paper.toml, or your own)"),
+    out_dir: Optional[Path] = typer.Option(None, "--out", help="suite output directory (default runs/suite-<name>)"),
+    only: Optional[list[str]] = typer.Option(None, "--only", help="run only these methods (repeatable, or comma-separated)"),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="run only these of the suite's seeds, e.g. 0,1"),
+    sets: Optional[list[str]] = typer.Option(None, "--set", help="override every run's config: SECTION.KEY=VALUE "
+                                             "(TOML value; repeatable), e.g. --set run.rounds=1"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="show the plan and each run's state; train nothing"),
+    jobs: int = typer.Option(1, "--jobs", min=1, help="runs trained at the same time (each gets cores / jobs threads)"),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads per run (default cores / jobs)"),
+) -> None:
+    """Train every (method, seed) of a suite, one `modfl train` process per run; finished runs are skipped, crashed
+    ones resumed. Rerun the same command to continue an interrupted suite."""
+    from modfl.experiments.runner import classify, run_threads, train_command, validate_configs, write_suite_files
+    from modfl.experiments.suite import load_suite
+
+    suite = load_suite(suite_file)
+    out_dir = out_dir or Path("runs") / f"suite-{suite.name}"
+    only_list = [o.strip() for item in only or [] for o in item.split(",") if o.strip()]
+    try:
+        seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
+    except ValueError:
+        raise UserError(f"--seeds {seeds!r}: give integers separated by commas, e.g. --seeds 0,1") from None
+    runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None, seed_list)
+    write_suite_files(suite, out_dir, runs)
+    validate_configs(runs)
+    statuses = [classify(r) for r in runs]
+    out.print(_plan_table(suite, statuses, out_dir))
+    bad = [st for st in statuses if st.state == "mismatch"]
+    if bad:
+        raise UserError(bad[0].detail)
+    if dry_run:
+        for st in statuses:
+            if st.state != "done":
+                out.print(escape(" ".join(train_command(st, run_threads(threads, jobs)))), highlight=False,
+                          soft_wrap=True)
+        return
+    outcomes = _execute_with_progress(suite, statuses, jobs, threads)
     failed = [o for o in outcomes if o.state == "failed"]
     ran = [o for o in outcomes if o.state == "finished"]
     out.print(f"{len(ran)} trained, {sum(o.state == 'done' for o in outcomes)} already done, {len(failed)} failed; "
