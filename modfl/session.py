@@ -29,6 +29,7 @@ import torch
 from modfl.core import plugins
 from modfl.core.checks import check_device, check_writable_dir
 from modfl.core.federation import Federation, Hooks
+from modfl.core.locks import lock_dir, unlock_dir
 from modfl.core.nodes import build_task, knobs, make_node
 from modfl.core.params import Param, resolve_params
 from modfl.core.plan import build_context, plan_phase
@@ -292,6 +293,7 @@ def launch(config: dict, *, at: Path | None = None, hooks: Hooks | None = None, 
     check_transport(config, link)
     rd, fresh, made = _run_dir(config, at)
     try:
+        lock_dir(rd.path, "run directory")     # one writer at a time (a second resume is refused, naming the first)
         asm = Assembled(config, rd.path, hooks, link=link, threads=0 if fresh else _recorded_threads(rd, config))
         if fresh:
             asm.federation.check_first_phase()
@@ -299,6 +301,7 @@ def launch(config: dict, *, at: Path | None = None, hooks: Hooks | None = None, 
             asm.federation.resume()
     except BaseException:
         if made:     # nothing was trained: do not leave an empty run directory behind
+            unlock_dir(rd.path)
             shutil.rmtree(rd.path, ignore_errors=True)
         raise
     if fresh or load_toml(rd.config) != _as_written(config):
@@ -372,6 +375,7 @@ def finish_run(asm: Assembled, run_dir: Path) -> dict:
     rd = RunDir(run_dir)
     rd.write_json(rd.summary, summary)
     write_plots(run_dir, fed.metrics_lines, fed.ledger, asm.partition.names, asm.task.primary_metric)
+    unlock_dir(run_dir)
     return summary
 
 

@@ -21,7 +21,8 @@ from modfl.core.interrupts import uninterrupted
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhasePlan, build_context, plan_phase
-from modfl.core.rundir import RunDir, atomic_write_text, load_tensors, read_json, save_tensors
+from modfl.core import integrity
+from modfl.core.rundir import DIGEST_KEY, RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
 from modfl.core.statedict import apply_delta
 from modfl.core.strategy import Phase, PhaseResult, Strategy
@@ -57,6 +58,7 @@ class Federation:
                  client_samples: dict[int, int] | None = None, threads: int | None = None):
         self.model = model
         self.threads = threads          # the run's thread count, recorded in checkpoints (a resume reuses it)
+        self.run_id: str | None = None  # drawn at the first checkpoint; binds the run's files (core/integrity.py)
         self.task = task
         self.strategy = strategy
         self.transport = transport
@@ -285,51 +287,88 @@ class Federation:
 
     def _write_checkpoint(self, r: int) -> None:
         rd = self.rundir
+        self.run_id = self.run_id or integrity.new_run_id()
         meta = {"round": str(r), "partition": self.partition.to_json(), "config_hash": self.config_hash,
-                "format": "modfl-checkpoint-1"}
+                "format": "modfl-checkpoint-1", "run_id": self.run_id}
         gpath, cpath = rd.round_files(r)
-        save_tensors(gpath, self.global_state, meta)
+        record = {"run_id": self.run_id, "global_sha256": save_tensors(gpath, self.global_state, meta)}
         states = self.transport.client_states()
         if states is not None:
             flat = {f"{cid}/{k}": v for cid, st in states.items() for k, v in st.items()}
-            save_tensors(cpath, flat, meta)
-        atomic_write_text(rd.ledger, self.ledger.to_csv())
+            record["clients_sha256"] = save_tensors(cpath, flat, meta)
+        ledger_text = self.ledger.to_csv()
+        atomic_write_text(rd.ledger, ledger_text)
+        record["ledger_sha256"] = integrity.text_digest(ledger_text)
+        record["metrics_sha256"] = integrity.metrics_digest(self.metrics_lines)
         info = {
             "round": r, "next_round": self.state.next_round, "global": gpath.name,
             "clients": cpath.name if states is not None else None,
             "strategy": self.strategy.state_dict(), "compute_s": {str(k): v for k, v in self.state.compute_s.items()},
             "wall_s": self.state.wall_s, "last_eval": self.state.last_eval, "config_hash": self.config_hash,
             "ledger_rows": len(self.ledger.rows), "metrics_lines": len(self.metrics_lines),
-            "threads": self.threads or torch.get_num_threads(),
+            "threads": self.threads or torch.get_num_threads(), "integrity": record,
         }
-        rd.write_json(rd.latest, info)
+        rd.write_json(rd.latest, integrity.seal(info))
         for old in rd.checkpoints.glob("round_*.safetensors"):
             if not old.name.startswith(f"round_{r:04d}."):
                 old.unlink(missing_ok=True)
 
     def resume(self) -> int:
-        """Restore the latest checkpoint of run_dir; returns the next round to run."""
+        """Restore the latest checkpoint of run_dir; returns the next round to run. Every file must be this run's, as
+        the checkpoint recorded it (`modfl.core.integrity`); the error names the one that is not."""
         assert self.rundir is not None
         rd = self.rundir
-        ck = rd.latest
-        if not ck.exists():
+        if not rd.latest.exists():
             # killed during round 0: start over, keeping only the (deterministic) evaluation of the untrained model
             self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] < 0]
             rd.rewrite_metrics(self.metrics_lines)
             return 0
+        info = self._read_latest()
+        record = info.get("integrity") or {}
+        self.run_id = record.get("run_id")
+        self._restore_global(info, record)
+        if info.get("clients"):
+            self.transport.load_client_states(self._read_clients(info, record))
+        self.strategy.load_state_dict(info["strategy"])
+        self.state = RunState(next_round=info["next_round"],
+                              compute_s={int(k): v for k, v in info["compute_s"].items()},
+                              wall_s=info["wall_s"], last_eval=info.get("last_eval"))
+        self.ledger = self._read_ledger(info)
+        integrity.check("ledger", integrity.text_digest(self.ledger.to_csv()), record.get("ledger_sha256"), rd.ledger,
+                        f"its rows up to round {info['round']} differ from what that checkpoint recorded (a value "
+                        "was changed, or the file is another run's)")
+        self.metrics_lines = self._read_metrics(info, record)
+        rd.rewrite_metrics(self.metrics_lines)
+        return self.state.next_round
+
+    def _read_latest(self) -> dict:
+        ck = self.rundir.latest
         info = read_json(ck, "; the run cannot be resumed from it")
         if not isinstance(info, dict) or not {"round", "next_round", "global", "strategy", "compute_s",
                                                "wall_s", "ledger_rows"} <= set(info):
             raise UserError(f"{ck} is damaged (fields missing); the run cannot be resumed from it")
+        integrity.check_seal(info, ck)
         if info.get("config_hash") != self.config_hash:
-            raise UserError(f"{rd.config} no longer matches the run's checkpoints (it was edited); "
+            raise UserError(f"{self.rundir.config} no longer matches the run's checkpoints (it was edited); "
                             "restore it or start a new run")
-        gpath = rd.checkpoints / info["global"]
-        gstate, meta = load_tensors(gpath)   # verifies the tensors' digest
-        # a checkpoint copied in from another run, or from another round, carries its own hash and round
-        if meta.get("config_hash", self.config_hash) != self.config_hash or meta.get("round") != str(info["round"]):
-            raise UserError(f"{gpath} belongs to another run or round (config hash {meta.get('config_hash')}, round "
+        return info
+
+    def _checked_file(self, path: Path, info: dict, record: dict, key: str) -> tuple[dict[str, torch.Tensor], dict]:
+        """A round file's tensors, refused unless it is the one latest.json recorded: this run, this round, these
+        tensors (`key`: its digest in the integrity record)."""
+        tensors, meta = load_tensors(path)   # verifies the tensors' own digest
+        # a checkpoint copied in from another run, or from another round, carries its own hash, id and round
+        if (meta.get("config_hash", self.config_hash) != self.config_hash or meta.get("round") != str(info["round"])
+                or meta.get("run_id", self.run_id) != self.run_id):
+            raise UserError(f"{path} belongs to another run or round (config hash {meta.get('config_hash')}, round "
                             f"{meta.get('round')}; latest.json expects {self.config_hash}, round {info['round']})")
+        integrity.check("tensor", meta.get(DIGEST_KEY, ""), record.get(key), path,
+                        "not the file the checkpoint recorded (copied in from elsewhere?)")
+        return tensors, meta
+
+    def _restore_global(self, info: dict, record: dict) -> None:
+        gpath = self.rundir.checkpoints / info["global"]
+        gstate, meta = self._checked_file(gpath, info, record, "global_sha256")
         if ModulePartition.from_json(meta.get("partition", "[]")) != self.partition:
             raise UserError(f"{self.run_dir}: the checkpoint's module partition differs from this model's; "
                             "resume with the same model and preset")
@@ -338,32 +377,27 @@ class Federation:
                 raise UserError(f"{self.run_dir}: checkpoint tensor {k} is missing or has another shape; "
                                 "resume with the same model and preset")
             v.copy_(gstate[k])
-        if info.get("clients"):
-            cpath = rd.checkpoints / info["clients"]
-            flat, cmeta = load_tensors(cpath)
-            if cmeta.get("config_hash", self.config_hash) != self.config_hash or cmeta.get("round") != str(info["round"]):
-                raise UserError(f"{cpath} belongs to another run or round (config hash {cmeta.get('config_hash')}, "
-                                f"round {cmeta.get('round')}; latest.json expects {self.config_hash}, round "
-                                f"{info['round']})")
-            states: dict[int, dict[str, torch.Tensor]] = {}
-            for fk, v in flat.items():
-                cid, k = fk.split("/", 1)
-                states.setdefault(int(cid), {})[k] = v
-            self.transport.load_client_states(states)
-        self.strategy.load_state_dict(info["strategy"])
-        self.state = RunState(next_round=info["next_round"],
-                              compute_s={int(k): v for k, v in info["compute_s"].items()},
-                              wall_s=info["wall_s"], last_eval=info.get("last_eval"))
-        self.ledger = self._read_ledger(info)
-        # keep only metrics of completed rounds (a killed run may have logged part of the next one)
+
+    def _read_clients(self, info: dict, record: dict) -> dict[int, dict[str, torch.Tensor]]:
+        flat, _ = self._checked_file(self.rundir.checkpoints / info["clients"], info, record, "clients_sha256")
+        states: dict[int, dict[str, torch.Tensor]] = {}
+        for fk, v in flat.items():
+            cid, k = fk.split("/", 1)
+            states.setdefault(int(cid), {})[k] = v
+        return states
+
+    def _read_metrics(self, info: dict, record: dict) -> list[dict]:
+        """metrics.jsonl's lines of the completed rounds (a killed run may have logged part of the next one)."""
+        rd = self.rundir
         lines = [ln for ln in rd.read_metrics() if ln.get("round", 0) <= info["round"]]
         want = info.get("metrics_lines")     # absent in checkpoints written before the count was stored
         if want is not None and len(lines) != want:
             raise UserError(f"{rd.metrics} has {len(lines)} lines up to round {info['round']}, the checkpoint "
                             f"recorded {want}; the file is damaged (restore it or start a new run)")
-        self.metrics_lines = lines
-        rd.rewrite_metrics(self.metrics_lines)
-        return self.state.next_round
+        integrity.check("metrics", integrity.metrics_digest(lines), record.get("metrics_sha256"), rd.metrics,
+                        f"its lines up to round {info['round']} differ from what that checkpoint recorded (edited, "
+                        "or another run's)")
+        return lines
 
     def _read_ledger(self, info: dict) -> CommLedger:
         """The ledger as of the checkpoint: a missing, unparsable or truncated ledger.csv is refused, since resuming

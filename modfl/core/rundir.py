@@ -259,11 +259,13 @@ def _canonical(blob: bytes) -> bytes:
     return len(text).to_bytes(8, "little") + text + blob[8 + n:]
 
 
-def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> None:
+def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> str:
+    """Write `tensors` with `metadata` and their digest (returned: what a checkpoint's integrity record holds)."""
     contiguous = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     meta = {k: str(v) for k, v in metadata.items()}
     meta[DIGEST_KEY] = tensors_digest(contiguous)
     atomic_write_bytes(path, _canonical(save(contiguous, metadata=meta)))
+    return meta[DIGEST_KEY]
 
 
 def verify_tensors(path: Path, tensors: Mapping[str, torch.Tensor], meta: Mapping[str, str]) -> None:

@@ -97,7 +97,9 @@ def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, 
     from modfl.transports.filedrop.enrolment import load_server_state
     from modfl.transports.filedrop.layout import DropLayout
     from modfl.transports.filedrop.plugin import DropLink
+    from modfl.core.locks import lock_dir
     info = _home(home)
+    lock_dir(Path(home), "drop server home")     # one server per home; a second gets the first one's pid
     st = load_server_state(Path(home) / "state")
     cfg = resolve_config({}, {}, Path(home) / "config.toml")
     names = sorted(st.clients)
