@@ -238,9 +238,12 @@ def _interrupted() -> int:
     from modfl.core.interrupts import received
     term = received() == signal.SIGTERM
     what = "terminated" if term else "interrupted"
-    if _run_dir is not None:
+    if _run_dir is not None and (Path(_run_dir) / "checkpoints" / "latest.json").exists():
         err.print(escape(f"{what}; the last completed round is checkpointed: resume with "
                          f"modfl train --resume {_run_dir}"), highlight=False, soft_wrap=True)
+    elif _run_dir is not None:
+        err.print(escape(f"{what} before the first round completed (nothing is checkpointed yet); "
+                         f"modfl train --resume {_run_dir} starts it over"), highlight=False, soft_wrap=True)
     else:
         err.print(what, highlight=False)
     return 143 if term else 130
@@ -251,8 +254,8 @@ def main() -> None:
     # process it is the thread count (auto: the free cores) that keeps a step near its quiet time, not the policy
     # (docs/BENCHMARKS.md, loaded machine)
     from modfl.core.interrupts import signals_as_interrupts
-    _mount_commands()
     try:
+        _mount_commands()       # inside: a Ctrl-C while the plugins' commands import is one line too
         # standalone_mode=False: click returns the exit code of typer.Exit instead of exiting, so it is passed on;
         # SIGTERM (systemd, docker stop, schedulers) takes Ctrl-C's path instead of killing the process mid-write
         with signals_as_interrupts():

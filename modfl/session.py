@@ -31,12 +31,12 @@ from modfl.core.checks import check_device, check_writable_dir
 from modfl.core.federation import Federation, Hooks
 from modfl.core.locks import lock_dir, unlock_dir
 from modfl.core.nodes import build_task, knobs, make_node
-from modfl.core.params import Param, resolve_params
+from modfl.core.params import Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
 from modfl.core.runparams import (DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
-from modfl.core.threads import apply_threads, choose_threads
+from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
@@ -100,6 +100,10 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     if task_name != mspec.task:
         raise ConfigError(f"{where_file}: model {mspec.name} serves task {mspec.task!r}, not {task_name!r}")
     preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
+    trspec_file = plugins.load("transports", str(base["run"].get("transport") or RUN_PARAM["transport"].default))
+    for sec, params in (("run", RUN_PARAMS), ("model", mspec.params), ("strategy", sspec.params),
+                        ("task", tspec.params), ("transport", trspec_file.params)):
+        check_file_types(params, base[sec], f"{where_file} [{sec}]")
     run_given = {**tspec.run_defaults, **base["run"]}
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
     run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
@@ -147,6 +151,12 @@ def check_config(config: dict, at: Path | None = None) -> None:
     precheck. Called before a run directory is made, so a refused start leaves nothing behind. `at`: the run
     directory itself when it is fixed (a resume, a drop server's HOME/run) instead of a new one under `--out`."""
     run = config["run"]
+    if not str(run["out"]).strip():
+        raise ConfigError("--out is empty; give the directory that holds run directories (default runs)")
+    cpus = usable_cpus()
+    if run["threads"] > cpus:
+        raise ConfigError(f"--threads {run['threads']} exceeds the {cpus} CPU(s) this process may use, which would "
+                          f"run many times slower; give at most {cpus} (0: auto)")
     if at is None:
         check_writable_dir(run["out"], "--out")
     else:

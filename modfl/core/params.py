@@ -85,6 +85,16 @@ def resolve_params(params: Iterable[Param], given: Mapping[str, Any], where: str
     return out
 
 
+def check_file_types(params: Iterable[Param], given: Mapping[str, Any], where: str) -> None:
+    """Values from a config file (TOML, or a dict in its layout) carry their own type: a quoted number is a mistake
+    there (`rounds = "3"`), where on a command line every value is text and is converted."""
+    by_name = {p.name: p for p in params}
+    for k, v in given.items():
+        p = by_name.get(k)
+        if p is not None and p.type is not str and isinstance(v, str):
+            raise ConfigError(f"{where}: {k} = {v!r} is a string; write it without quotes ({_TYPES[p.type]})")
+
+
 # -- declaring knobs once --------------------------------------------------------------------------------------------------
 class Knob:
     """A declared parameter as a class attribute: the one place its name, type, default, help and limits are written.

@@ -85,8 +85,8 @@ def experiment(
     except ValueError:
         raise UserError(f"--seeds {seeds!r}: give integers separated by commas, e.g. --seeds 0,1") from None
     runs = suite.plan(out_dir, only_list or None, list(sets) if sets else None, seed_list)
+    validate_configs(runs, suite)          # before anything is written: a refused suite leaves no folder
     write_suite_files(suite, out_dir, runs)
-    validate_configs(runs)
     statuses = [classify(r) for r in runs]
     out.print(_plan_table(suite, statuses, out_dir))
     bad = [st for st in statuses if st.state == "mismatch"]

@@ -215,12 +215,17 @@ def write_suite_files(suite: Suite, out: Path, runs: Sequence[PlannedRun]) -> No
         atomic_write_text(r.config_path, config_text(r, suite))
 
 
-def validate_configs(runs: Sequence[PlannedRun]) -> None:
-    """Resolve every generated config as `modfl train` will, so a typo fails before hours of training."""
-    from modfl.session import resolve_config
+def validate_configs(runs: Sequence[PlannedRun], suite: Suite | None = None) -> None:
+    """Resolve every generated config as `modfl train` will, so a typo fails before hours of training. With `suite`
+    the configs are checked as they will be written, before anything is (a refused suite leaves no folder)."""
+    import tomllib
+    from modfl.session import resolve_config, resolve_config_dict
     for r in runs:
         try:
-            resolve_config({}, {}, r.config_path)
+            if suite is not None:
+                resolve_config_dict(tomllib.loads(config_text(r, suite)))
+            else:
+                resolve_config({}, {}, r.config_path)
         except UserError as e:
             raise ConfigError(f"method {r.method} seed {r.seed}: {e}") from None
 

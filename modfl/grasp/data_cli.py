@@ -48,12 +48,14 @@ def check(
 @app.command("synth")
 def synth(
     out: Path = typer.Option(..., "--out", help="empty folder to write the root into"),
-    scenes: Optional[int] = typer.Option(None, "--scenes", help="train scenes (ids 0..N-1, at most 100)"),
-    views: Optional[int] = typer.Option(None, "--views", help="camera views (frames) per scene"),
+    scenes: Optional[int] = typer.Option(None, "--scenes", min=1, max=100,
+                                         help="train scenes (ids 0..N-1, at most 100)"),
+    views: Optional[int] = typer.Option(None, "--views", min=1, help="camera views (frames) per scene"),
     seed: int = typer.Option(0, "--seed", help="generator seed; same seed, same bytes"),
     preset: str = typer.Option("default", "--preset", help="ci, default or benchmark"),
-    test_scenes: Optional[int] = typer.Option(None, "--test-scenes", help="scenes per test split (seen/similar/novel)"),
-    procs: int = typer.Option(2, "--procs", help="worker processes"),
+    test_scenes: Optional[int] = typer.Option(None, "--test-scenes", min=0,
+                                              help="scenes per test split (seen/similar/novel)"),
+    procs: int = typer.Option(2, "--procs", min=1, max=256, help="worker processes"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Generate a synthetic GraspNet-1B-format root (object library, scenes, labels)."""
@@ -67,7 +69,7 @@ def synth(
     check_writable_dir(out, "--out")
     p = preset_params(preset, train_scenes=scenes, views=views, seed=seed, test_scenes=test_scenes)
     t0 = time.perf_counter()
-    root = synth_into(out, p, procs=max(1, procs), progress=not quiet)
+    root = synth_into(out, p, procs=procs, progress=not quiet)
     typer.echo(f"{root}: synthetic root ready ({p.train_scenes} train + 3x{p.test_scenes} test scenes x {p.views} views, "
                f"{p.n_objects} objects, key {p.key()}, {time.perf_counter() - t0:.1f} s)")
 
