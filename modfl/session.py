@@ -253,10 +253,33 @@ class Assembled:
         if spec.kind == plugins.SPAWNS:
             samples = {c: len(self.task.client_dataset(c)) for c in range(self.task.num_clients)}
             return spec.factory(replace(ctx, client_samples=samples), **opts), samples
+        check_memory(self.task.num_clients, ctx.global_state)
         nodes = [make_node(self.config, self.task, c, self.model, self.partition, ctx.global_state,
                            self.config["run"]["device"]) for c in range(self.task.num_clients)]
         samples = {n.client_id: n.num_samples for n in nodes}
         return spec.factory(nodes, replace(ctx, client_samples=samples), **opts), samples
+
+
+def _mem_available() -> int | None:
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def check_memory(clients: int, state: Mapping[str, torch.Tensor], available: int | None = None) -> None:
+    """In-process clients each hold a copy of the model state: refuse a federation whose states alone would take
+    more than 80 % of the memory available now, before building any (the kernel's OOM killer gives no message)."""
+    need = clients * sum(t.numel() * t.element_size() for t in state.values())
+    available = _mem_available() if available is None else available
+    if available is not None and need > 0.8 * available:
+        raise ConfigError(f"{clients} in-process clients need {need / 1e9:.1f} GB for their model states, more than "
+                          f"80 % of the {available / 1e9:.1f} GB available; use fewer --clients, or a transport whose "
+                          "clients run elsewhere (--transport filedrop or flower)")
 
 
 def identity(config: Mapping[str, Any]) -> dict:

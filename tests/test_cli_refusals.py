@@ -92,3 +92,13 @@ def test_a_suite_with_an_unknown_method_leaves_no_folder(capsys, tmp_path):
     code, _, err = main(capsys, "experiment", str(suite), "--out", str(tmp_path / "out"))
     assert code == 2 and "q7" in err and "Traceback" not in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_in_process_clients_beyond_the_memory_are_refused_before_any_is_built():
+    import torch
+    from modfl.errors import ConfigError
+    from modfl.session import check_memory
+    state = {"w": torch.zeros(1000, 1000)}           # 4 MB per client
+    check_memory(10, state, available=10**9)
+    with pytest.raises(ConfigError, match=r"10000 in-process clients need 40.0 GB"):
+        check_memory(10_000, state, available=24 * 10**9)
