@@ -18,26 +18,12 @@ import modfl
 from modfl import cli
 from modfl.core.runparams import RUN_PARAMS
 from modfl.errors import UserError
+from cliutil import main  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # toy has 5 modules: zeta 9 is refused by the strategy's own check against the model's partition
 BAD = ["--model", "toy", "--strategy", "adaptive", "--zeta", "9", "--clients", "2", "--rounds", "1"]
 BAD_MESSAGE = "zeta must be in 1..5"
-
-
-def main(capsys, *args: str) -> tuple[int, str, str]:
-    cli._run_dir = None
-    old = sys.argv
-    sys.argv = ["modfl", *args]
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-    o, e = capsys.readouterr()
-    return code, o, e
 
 
 def _error_line(err: str) -> str:
@@ -159,7 +145,7 @@ def test_transport_kind_decides_what_the_session_builds(monkeypatch):
 
 # -- the layer rule --------------------------------------------------------------------------------------------------
 # lowest first; a module may import its own layer and those below it, never one above (docs/architecture.md)
-ENTRY_MODULES = {"modfl", "modfl.cli", "modfl.cliopts", "modfl.transports.filedrop.cli", "modfl.grasp.data_cli",
+ENTRY_MODULES = {"modfl", "modfl.entry", "modfl.cli", "modfl.cliopts", "modfl.transports.filedrop.cli", "modfl.grasp.data_cli",
                  "modfl.grasp.predict_cli", "modfl.grasp.eval.cli", "modfl.experiments.cli",
                  "modfl.engines.flower.server_app", "modfl.__main__"}
 LAYERS = [

@@ -11,24 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from modfl import cli
+from cliutil import main  # noqa: E402
 
 MODFL = str(Path(sys.executable).parent / "modfl")
-
-
-def main(capsys, *args: str) -> tuple[int, str, str]:
-    cli._run_dir = None
-    old = sys.argv
-    sys.argv = ["modfl", *args]
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-    o, e = capsys.readouterr()
-    return code, o, e
 
 
 def test_ctrl_c_while_the_command_imports_is_one_line_exit_130():

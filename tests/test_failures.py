@@ -19,28 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from modfl import cli
 from modfl.core.rundir import RunDir
+from cliutil import main  # noqa: E402
 
 MODFL = str(Path(sys.executable).parent / "modfl")
 TOY = ["train", "--model", "toy", "--strategy", "adaptive", "--zeta", "2", "--clients", "3",
        "--samples-per-client", "32", "--eval-every", "0"]
-
-
-def main(capsys, *args: str) -> tuple[int, str, str]:
-    """Run `modfl ARGS` through the real entry point in this process: (exit status, stdout, stderr)."""
-    cli._run_dir = None
-    old = sys.argv
-    sys.argv = ["modfl", *args]
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = old
-    o, e = capsys.readouterr()
-    return code, o, e
 
 
 def one_line_error(code: int, err: str, *needles: str) -> None:

@@ -12,28 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from modfl import cli
+from cliutil import main  # noqa: E402
 
 TOY = ["train", "--model", "toy", "--strategy", "adaptive", "--clients", "2", "--samples-per-client", "16",
        "--eval-every", "0", "--threads", "1", "--json"]
-
-
-def main(capsys, *args: str) -> tuple[int, str, str]:
-    cli._run_dir = None
-    old = sys.argv
-    sys.argv = ["modfl", *args]
-    try:
-        cli.main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = old
-        from modfl.core import locks
-        for d in list(locks._HELD):        # as if the command's process had exited
-            locks.unlock_dir(Path(d))
-    o, e = capsys.readouterr()
-    return code, o, e
 
 
 def _run(capsys, tmp_path, seed=0, rounds=2, name="run") -> Path:
