@@ -7,26 +7,42 @@ One rule for every file: a cheaper "rename only" variant for bulk data would mak
 file system's ordering of data and metadata.
 
 The file gets the mode an ordinary `open(path, "w")` would give (0o666 less the umask), not `mkstemp`'s 0o600, so a
-run directory or data root written by one user stays readable by the group the umask allows.
+run directory or data root written by one user stays readable by the group the umask allows. The file drop's writer
+(`transports/filedrop/atomic.py`) is this one with its own temporary names, an explicit mode, "create if absent" and
+its crash-test kill points.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Callable
 
-_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+# O_NOFOLLOW changes nothing next to O_EXCL (which already refuses any existing name, a link included); it is kept so
+# the flags say what the drop's writer relies on
+_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOFOLLOW", 0)
 
 
-def _open_temp(path: Path) -> tuple[int, Path]:
+def _default_temp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.urandom(4).hex()}.tmp")
+
+
+def _open_temp(path: Path, mode: int | None, temp_path: Callable[[Path], Path]) -> tuple[int, Path]:
     # O_EXCL with a random name instead of tempfile.mkstemp: mkstemp forces mode 0o600, whereas os.open with 0o666
-    # lets the kernel apply the umask, as for any other new file
+    # lets the kernel apply the umask, as for any other new file; an explicit mode is set at creation (a private key
+    # is never readable by others, not even for a moment)
     for _ in range(100):
-        tmp = path.with_name(f".{path.name}.{os.urandom(4).hex()}.tmp")
+        tmp = temp_path(path)
         try:
-            return os.open(tmp, _FLAGS, 0o666), tmp
+            fd = os.open(tmp, _FLAGS, 0o666 if mode is None else mode)
         except FileExistsError:
             continue
+        if mode is not None:
+            try:
+                os.fchmod(fd, mode)  # the umask may have narrowed the mode; make it what was asked
+            except OSError:
+                pass
+        return fd, tmp
     raise FileExistsError(f"{path.parent}: could not create a temporary file for {path.name}")
 
 
@@ -44,17 +60,45 @@ def fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write `data` to `path` atomically and durably (temp file, fsync, rename, fsync of the directory)."""
+def _commit(tmp: Path, path: Path, overwrite: bool) -> None:
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    # link() fails with EEXIST instead of replacing: an atomic "create if absent" for a complete file
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError:
+        # file systems without hard links (FAT): check, then rename (the window is the writer's own where the folder
+        # is private)
+        if path.exists():
+            raise FileExistsError(str(path))
+        os.replace(tmp, path)
+    else:
+        os.unlink(tmp)
+
+
+def atomic_write_bytes(path: Path | str, data: bytes | bytearray | memoryview, *, mode: int | None = None,
+                       overwrite: bool = True, temp_path: Callable[[Path], Path] | None = None,
+                       before_commit: Callable[[], None] | None = None) -> None:
+    """Write `data` to `path` atomically and durably (temp file, fsync, rename, fsync of the directory).
+
+    `mode` None: 0o666 less the umask (an ordinary new file); an int: exactly that mode. `overwrite=False` never
+    replaces an existing file (FileExistsError). `temp_path(path)` names the temporary file (default
+    `.<name>.<random>.tmp` beside it); `before_commit()` runs once the data is synced, before the rename.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = _open_temp(path)
+    fd, tmp = _open_temp(path, mode, temp_path or _default_temp)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if before_commit is not None:
+            before_commit()
+        _commit(tmp, path, overwrite)
     except BaseException:
         try:
             os.unlink(tmp)
