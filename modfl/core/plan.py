@@ -89,12 +89,26 @@ def plan_phase(ctx: StrategyContext, phase: Phase, where: str = "") -> PhasePlan
     if not isinstance(phase, Phase):
         raise PhaseError([f"{where} returned {type(phase).__name__}; it must return a modfl.core.strategy.Phase "
                           "(or None to end the round)"])
-    names = ctx.partition.names
     label = f"{where}: phase {phase.name!r}"
     fatal: list[str] = []
     warnings: list[str] = []
     if not isinstance(phase.name, str) or not phase.name:
         fatal.append(f"{where}: phase name {phase.name!r} must be a non-empty string")
+    _check_module_fields(ctx, phase, label, fatal, warnings)
+    _check_key_fields(ctx, phase, label, fatal, warnings)
+    if isinstance(phase.local_epochs, bool) or not isinstance(phase.local_epochs, int) or phase.local_epochs < 1:
+        fatal.append(f"{label} has local_epochs={phase.local_epochs!r}; it must be an int >= 1")
+    if phase.weighting not in WEIGHTINGS:
+        fatal.append(f"{label} has weighting={phase.weighting!r}; use 'samples' or 'uniform'")
+    clients = _check_clients(ctx, phase, label, fatal)
+    if fatal:
+        raise PhaseError(fatal)
+    return _resolve(ctx, phase, label, clients, warnings)
+
+
+def _check_module_fields(ctx: StrategyContext, phase: Phase, label: str, fatal: list[str],
+                         warnings: list[str]) -> None:
+    names = ctx.partition.names
     for fld in MODULE_FIELDS:
         val = getattr(phase, fld)
         if isinstance(val, str):
@@ -110,6 +124,9 @@ def plan_phase(ctx: StrategyContext, phase: Phase, where: str = "") -> PhasePlan
         dup = sorted({str(m) for m in val if list(val).count(m) > 1})
         if dup:
             warnings.append(f"{label} lists module(s) {', '.join(dup)} twice in {fld}")
+
+
+def _check_key_fields(ctx: StrategyContext, phase: Phase, label: str, fatal: list[str], warnings: list[str]) -> None:
     for fld in KEY_FIELDS:
         val = getattr(phase, fld)
         if val is None:
@@ -122,10 +139,10 @@ def plan_phase(ctx: StrategyContext, phase: Phase, where: str = "") -> PhasePlan
             fatal.append(f"{label} names unknown or integer (non-travelling) keys in {fld}: {_short(bad)}")
         if len(set(val)) != len(val):
             warnings.append(f"{label} lists some keys twice in {fld}")
-    if isinstance(phase.local_epochs, bool) or not isinstance(phase.local_epochs, int) or phase.local_epochs < 1:
-        fatal.append(f"{label} has local_epochs={phase.local_epochs!r}; it must be an int >= 1")
-    if phase.weighting not in WEIGHTINGS:
-        fatal.append(f"{label} has weighting={phase.weighting!r}; use 'samples' or 'uniform'")
+
+
+def _check_clients(ctx: StrategyContext, phase: Phase, label: str, fatal: list[str]):
+    """The phase's participants (every client when it names none); a bad list adds to `fatal`."""
     n = ctx.num_clients
     clients = tuple(range(n)) if phase.clients is None else phase.clients
     if phase.clients is not None:
@@ -136,8 +153,12 @@ def plan_phase(ctx: StrategyContext, phase: Phase, where: str = "") -> PhasePlan
             bad = [c for c in clients if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < n]
             if bad or len(set(clients)) != len(clients):
                 fatal.append(f"{label} has clients={tuple(clients)!r}; ids must be distinct ints in 0..{n - 1}")
-    if fatal:
-        raise PhaseError(fatal)
+    return clients
+
+
+def _resolve(ctx: StrategyContext, phase: Phase, label: str, clients, warnings: list[str]) -> PhasePlan:
+    """The plan of a validated phase: its keys per direction and their bytes (`warnings` gains the suspicious)."""
+    names = ctx.partition.names
 
     def keys(modules, explicit) -> tuple[str, ...]:
         if explicit is not None:
