@@ -6,7 +6,7 @@ import torch
 
 from modfl.errors import UserError
 from modfl.models.economicgrasp import build_model, collate
-from modfl.models.economicgrasp.geometry import grasp_views, viewpoint_to_matrix
+from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 from modfl.models.economicgrasp.labels import process_grasp_labels
 from modfl.models.economicgrasp.loss import score_class
 from modfl.models.economicgrasp.synthetic import synthetic_sample

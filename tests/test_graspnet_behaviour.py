@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from modfl.errors import UserError
-from modfl.models.economicgrasp.geometry import grasp_views, viewpoint_to_matrix
+from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 from modfl.models.graspnet import build_model, collate
 from modfl.models.graspnet.labels import process_grasp_labels
 from modfl.models.graspnet.pointnet2 import SharedMLP

@@ -102,26 +102,13 @@ def matrix_to_viewpoint_params(rotations: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def viewpoint_params_to_matrix_torch(towards, angle):
-    """Torch twin of :func:`viewpoint_params_to_matrix` (differentiable, any device/dtype)."""
-    import torch
+    """Torch twin of :func:`viewpoint_params_to_matrix` (differentiable, any device/dtype).
 
-    angle = torch.as_tensor(angle, dtype=towards.dtype, device=towards.device).expand(towards.shape[:-1])
-    axis_x = towards / towards.norm(dim=-1, keepdim=True)
-    zeros = torch.zeros_like(axis_x[..., 0])
-    axis_y = torch.stack([-axis_x[..., 1], axis_x[..., 0], zeros], dim=-1)
-    y_norm = axis_y.norm(dim=-1, keepdim=True)
-    degenerate = y_norm == 0
-    unit_y = torch.tensor([0.0, 1.0, 0.0], dtype=towards.dtype, device=towards.device)
-    axis_y = torch.where(degenerate, unit_y, axis_y / torch.where(degenerate, torch.ones_like(y_norm), y_norm))
-    axis_z = torch.cross(axis_x, axis_y, dim=-1)
-    base = torch.stack([axis_x, axis_y, axis_z], dim=-1)
-    c, s = torch.cos(angle), torch.sin(angle)
-    one = torch.ones_like(c)
-    rx = torch.stack(
-        [torch.stack([one, zeros, zeros], -1), torch.stack([zeros, c, -s], -1), torch.stack([zeros, s, c], -1)],
-        dim=-2,
-    )
-    return base @ rx
+    It is the models' own rotation (`modfl.models.geometry.viewpoint_to_matrix`, which imports torch only), so the
+    task and the networks share one implementation."""
+    from modfl.models.geometry import viewpoint_to_matrix
+
+    return viewpoint_to_matrix(towards, angle)
 
 
 def rotation_angle_between(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import torch
 
-from .geometry import viewpoint_to_matrix
+from modfl.models.geometry import viewpoint_to_matrix
 
 SCORE_BIN_VALUES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 GRASP_HEIGHT = 0.02

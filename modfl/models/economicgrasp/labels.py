@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
+from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 from modfl.models.ops import knn
-
-from .geometry import grasp_views, viewpoint_to_matrix
 
 VALID_LABEL_DISTANCE = 0.005
 NO_LABEL_WIDTH = 0.1

@@ -15,12 +15,13 @@ from torch import nn
 
 from modfl.core.partition import ModulePartition
 from modfl.errors import UserError
+from modfl.models.checkpoints import load_official_state_dict
+from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 from modfl.models.ops import SparseLevel, SparseTensor, furthest_point_sample, sparse_quantize, voxel_coordinates
 
 from .backbone import TDUnet
 from .collate import check_labels, check_points
 from .decode import decode_grasps
-from .geometry import grasp_views, viewpoint_to_matrix
 from .heads import CylinderGrouping, GraspableNet, GraspHead, ViewNet, sample_views
 from .labels import process_grasp_labels
 from .loss import LOSS_WEIGHTS, economic_losses, score_class
@@ -177,23 +178,8 @@ class EconomicGrasp(nn.Module):
         A leading `module.` (DataParallel) is stripped. Missing, unexpected or mis-shaped keys raise a UserError that
         names the first few, so a checkpoint of another preset fails clearly.
         """
-        sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
-        own = self.state_dict()
-        missing = [k for k in own if k not in sd]
-        unexpected = [k for k in sd if k not in own]
-        wrong = [f"{k} {tuple(sd[k].shape)} (model {tuple(own[k].shape)})" for k in own
-                 if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
-        if wrong:
-            raise UserError(f"checkpoint shapes differ from this preset: {'; '.join(wrong[:3])}"
-                            f"{' ...' if len(wrong) > 3 else ''}; build the model with the preset it was trained with")
-        if strict and (missing or unexpected):
-            parts = []
-            if missing:
-                parts.append(f"missing {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
-            if unexpected:
-                parts.append(f"unexpected {', '.join(unexpected[:3])}{' ...' if len(unexpected) > 3 else ''}")
-            raise UserError(f"checkpoint keys do not match EconomicGrasp: {'; '.join(parts)}")
-        self.load_state_dict(sd, strict=strict)
+        load_official_state_dict(self, state_dict, strict, shapes_of="this preset", keys_of="EconomicGrasp",
+                                 shape_hint="; build the model with the preset it was trained with")
 
 
 __all__ = ["EconomicGrasp", "MODULE_PREFIXES", "LOSS_WEIGHTS"]

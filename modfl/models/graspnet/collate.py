@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from modfl.errors import UserError
+from modfl.models.batching import collate_samples
 
 LABEL_LIST_KEYS = ("object_poses_list", "grasp_points_list", "grasp_labels_list", "grasp_offsets_list",
                    "grasp_tolerance_list")
@@ -46,26 +47,13 @@ def _tensor(x: Any, what: str) -> torch.Tensor:
 
 def collate(samples: Sequence[dict]) -> dict:
     """Stack per-sample dicts into a batch: point arrays become (B, N, ...) tensors, label lists stay per scene."""
-    if not samples:
-        raise GraspNetInputError("cannot collate an empty list of samples")
-    batch: dict[str, Any] = {}
-    for key in samples[0]:
-        values = [s.get(key) for s in samples]
-        if key in LABEL_LIST_KEYS:
-            batch[key] = [[_tensor(a, f"sample {i} {key}[{j}]") for j, a in enumerate(v)] for i, v in enumerate(values)]
-        elif isinstance(values[0], (np.ndarray, torch.Tensor)) and not (
-                isinstance(values[0], np.ndarray) and values[0].dtype == object):
-            ts = [_tensor(v, f"sample {i} {key}") for i, v in enumerate(values)]
-            if len({tuple(t.shape) for t in ts}) > 1:
-                if key in POINT_KEYS:
-                    raise GraspNetInputError(f"samples disagree on the shape of {key!r}; sample every scene to the "
-                                             f"same number of points (the model's num_points)")
-                batch[key] = ts
-            else:
-                batch[key] = torch.stack(ts)
-        else:
-            batch[key] = values
-    return batch
+    return collate_samples(samples, label_list_keys=LABEL_LIST_KEYS, point_keys=POINT_KEYS, tensor=_tensor,
+                           error=GraspNetInputError, shape_mismatch=_shape_mismatch)
+
+
+def _shape_mismatch(key: str, shapes: set) -> str:
+    return (f"samples disagree on the shape of {key!r}; sample every scene to the "
+            f"same number of points (the model's num_points)")
 
 
 def check_points(batch: dict) -> torch.Tensor:

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from modfl.models.economicgrasp.geometry import viewpoint_to_matrix
+from modfl.models.geometry import viewpoint_to_matrix
 
 GRASP_HEIGHT = 0.02
 GRASP_MAX_WIDTH = 0.1

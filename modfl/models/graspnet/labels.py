@@ -24,7 +24,7 @@ from typing import Any, Mapping
 
 import torch
 
-from modfl.models.economicgrasp.geometry import viewpoint_to_matrix
+from modfl.models.geometry import viewpoint_to_matrix
 from modfl.models.ops import knn
 
 GRASP_MAX_WIDTH = 0.1

@@ -19,7 +19,8 @@ from torch import nn
 
 from modfl.core.partition import ModulePartition
 from modfl.errors import UserError
-from modfl.models.economicgrasp.geometry import grasp_views, viewpoint_to_matrix
+from modfl.models.checkpoints import load_official_state_dict
+from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 
 from .collate import check_labels, check_points
 from .decode import decode_grasps
@@ -146,23 +147,7 @@ class GraspNet(nn.Module):
 
         Missing, unexpected or mis-shaped keys raise a UserError naming the first few.
         """
-        sd = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state_dict.items()}
-        own = self.state_dict()
-        missing = [k for k in own if k not in sd]
-        unexpected = [k for k in sd if k not in own]
-        wrong = [f"{k} {tuple(sd[k].shape)} (model {tuple(own[k].shape)})" for k in own
-                 if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
-        if wrong:
-            raise UserError(f"checkpoint shapes differ from graspnet-baseline: {'; '.join(wrong[:3])}"
-                            f"{' ...' if len(wrong) > 3 else ''}")
-        if strict and (missing or unexpected):
-            parts = []
-            if missing:
-                parts.append(f"missing {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
-            if unexpected:
-                parts.append(f"unexpected {', '.join(unexpected[:3])}{' ...' if len(unexpected) > 3 else ''}")
-            raise UserError(f"checkpoint keys do not match graspnet-baseline: {'; '.join(parts)}")
-        self.load_state_dict(sd, strict=strict)
+        load_official_state_dict(self, state_dict, strict, shapes_of="graspnet-baseline", keys_of="graspnet-baseline")
 
 
 __all__ = ["GraspNet", "MODULE_PREFIXES", "THRESH_BAD"]

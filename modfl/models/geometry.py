@@ -1,7 +1,8 @@
 """Grasp-frame geometry in torch: template views and view/angle rotations (GraspNet conventions).
 
-Kept inside the model package (rather than importing `modfl.grasp`) so the model depends on `core` only; a test checks
-that both give identical views and rotations.
+Shared by the GPD model plugins (EconomicGrasp, GraspNet-baseline). Kept in the models package (rather than importing
+`modfl.grasp`) so a model depends on `core` only; `modfl.grasp.geometry`'s torch twin is this rotation, and a test
+checks that views and rotations match its numpy ones.
 """
 
 from __future__ import annotations
