@@ -136,28 +136,17 @@ def _counts_tree(scene: np.ndarray, g: np.ndarray, fw, fl, approach, chunk_elems
     fewer pairs than the dense pass for a tabletop frame."""
     from scipy.spatial import cKDTree
 
+    from modfl.grasp.gripper import count_gripper_points
+
     n = g.shape[0]
     rot, t = g[:, COLS_ROTATION].reshape(n, 3, 3), g[:, COLS_TRANSLATION]
     w, h, d = g[:, COL_WIDTH], g[:, COL_HEIGHT], g[:, COL_DEPTH]
     reach_x = np.maximum(np.abs(d), np.abs(d - fl - fw - approach))
     radius = np.sqrt(reach_x ** 2 + (w / 2 + fw) ** 2 + (h / 2) ** 2) * (1 + 1e-6) + 1e-9
-    tree = cKDTree(scene)
-    count = np.zeros(n, dtype=np.int64)
-    inner = np.zeros(n, dtype=np.int64)
-    step = max(1, chunk_elems // 1000)
-    for a in range(0, n, step):
-        sl = slice(a, min(n, a + step))
-        hits = tree.query_ball_point(t[sl], radius[sl], return_sorted=False)
-        sizes = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
-        if sizes.sum() == 0:
-            continue
-        pi = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if h])
-        gi = np.repeat(np.arange(sl.start, sl.stop), sizes)
-        local = np.einsum("pi,pij->pj", scene[pi] - t[gi], rot[gi])
-        body, inn = _box_masks(local[:, 0], local[:, 1], local[:, 2], w[gi] / 2, h[gi] / 2, d[gi], fw, fl, approach)
-        count += np.bincount(gi[body], minlength=n)
-        inner += np.bincount(gi[inn], minlength=n)
-    return count, inner
+    return count_gripper_points(
+        cKDTree(scene), scene, rot, t, radius, max(1, chunk_elems // 1000),
+        lambda local, gi: _box_masks(local[:, 0], local[:, 1], local[:, 2], w[gi] / 2, h[gi] / 2, d[gi], fw, fl,
+                                     approach))
 
 
 def detect_collisions(scene: torch.Tensor, grasps: np.ndarray | torch.Tensor, config: CollisionConfig = CollisionConfig(),

@@ -94,24 +94,42 @@ def check_points(
     n = rotations.shape[0]
     widths = np.broadcast_to(np.asarray(widths, dtype=np.float64), (n,))
     depths = np.broadcast_to(np.asarray(depths, dtype=np.float64), (n,))
-    collision = np.zeros(n, dtype=bool)
-    inner_count = np.zeros(n, dtype=np.int64)
+    body_count = inner_count = np.zeros(n, dtype=np.int64)
     if n and len(points):
         tree = cKDTree(points) if tree is None else tree
         radius = gripper.reach(widths, depths)
-        for start in range(0, n, chunk):
-            sl = slice(start, min(start + chunk, n))
-            hit_lists = tree.query_ball_point(translations[sl], radius[sl], return_sorted=False)
-            counts = np.fromiter(map(len, hit_lists), dtype=np.int64, count=len(hit_lists))
-            if counts.sum() == 0:
-                continue
-            point_idx = np.concatenate([np.asarray(h, dtype=np.int64) for h in hit_lists if h])
-            grasp_idx = np.repeat(np.arange(sl.start, sl.stop), counts)
-            local = np.einsum("pi,pij->pj", points[point_idx] - translations[grasp_idx], rotations[grasp_idx])
-            body, inner = classify_local_points(local, widths[grasp_idx], depths[grasp_idx], gripper)
-            collision |= np.bincount(grasp_idx[body], minlength=n) > 0
-            inner_count += np.bincount(grasp_idx[inner], minlength=n)
+        body_count, inner_count = count_gripper_points(
+            tree, points, rotations, translations, radius, chunk,
+            lambda local, gi: classify_local_points(local, widths[gi], depths[gi], gripper))
+    collision = body_count > 0
     return GripperCheck(collision=collision, inner_count=inner_count, empty=inner_count < gripper.empty_thresh)
+
+
+def count_gripper_points(tree: cKDTree, points: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+                         radius: np.ndarray, chunk: int, classify) -> tuple[np.ndarray, np.ndarray]:
+    """(G,) counts of the points in each grasp's gripper body and in its closing region, by KD-tree ball query.
+
+    Only the points of `tree` (built over `points`) within `radius[g]` of grasp g's point `translations[g]` are
+    examined; `chunk` grasps are queried at a time to bound memory. `classify(local, grasp_idx)` gets the gripper-local
+    coordinates q = (p − t)ᵀR of the (point, grasp) pairs and the grasp of each, and returns their (body, inner)
+    boolean masks.
+    """
+    n = rotations.shape[0]
+    body_count = np.zeros(n, dtype=np.int64)
+    inner_count = np.zeros(n, dtype=np.int64)
+    for start in range(0, n, chunk):
+        sl = slice(start, min(start + chunk, n))
+        hit_lists = tree.query_ball_point(translations[sl], radius[sl], return_sorted=False)
+        counts = np.fromiter(map(len, hit_lists), dtype=np.int64, count=len(hit_lists))
+        if counts.sum() == 0:
+            continue
+        point_idx = np.concatenate([np.asarray(h, dtype=np.int64) for h in hit_lists if h])
+        grasp_idx = np.repeat(np.arange(sl.start, sl.stop), counts)
+        local = np.einsum("pi,pij->pj", points[point_idx] - translations[grasp_idx], rotations[grasp_idx])
+        body, inner = classify(local, grasp_idx)
+        body_count += np.bincount(grasp_idx[body], minlength=n)
+        inner_count += np.bincount(grasp_idx[inner], minlength=n)
+    return body_count, inner_count
 
 
 def min_plane_height(
