@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from modfl.errors import UserError
 from modfl.grasp.eval.scene import SceneGeometry
 from modfl.grasp.forceclosure import FRICTION_COEFS, min_friction_at
-from modfl.grasp.geometry import COL_SCORE, COL_WIDTH, split_grasp_array, validate_grasp_array
+from modfl.grasp.geometry import COL_SCORE, COL_WIDTH, GraspFields, split_grasp_array, validate_grasp_array
 from modfl.grasp.gripper import GRASPNET_GRIPPER, GripperModel, check_plane, check_points
 from modfl.grasp.nms import grasp_nms
 
@@ -114,74 +114,38 @@ def evaluate_frame(
     source: str | None = None,
 ) -> FrameResult:
     """Score (N, 17) camera-frame grasps on one frame (see the module docstring for the steps)."""
-    if top_k < 1:
-        raise UserError(f"top_k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
-    if table not in TABLE_MODES:
-        raise UserError(f"table mode {table!r} is unknown; use one of {', '.join(TABLE_MODES)}")
-    if contacts not in CONTACT_MODES:
-        raise UserError(f"contact backend {contacts!r} is unknown; use sdf (graspnetAPI's) or mesh (exact raycasts)")
-    if len(scene.objects) == 0:
-        raise UserError(f"{scene.name}: the frame has no objects to evaluate against")
+    _check_options(scene, top_k, table, contacts)
     g = validate_grasp_array(grasps, source or scene.name).copy()
     num_input = len(g)
     g[:, COL_WIDTH] = np.clip(g[:, COL_WIDTH], 0.0, max_width)
 
     g = g[grasp_nms(g)]
     num_after_nms = len(g)
-    empty_result = FrameResult(
-        precision=np.zeros((top_k, len(coefs))),
-        grasps=g[:0],
-        min_friction=np.zeros(0),
-        collision=np.zeros(0, bool),
-        empty=np.zeros(0, bool),
-        object_index=np.zeros(0, np.int64),
-        num_input=num_input,
-        num_after_nms=num_after_nms,
-    )
     if num_after_nms == 0:
-        return empty_result
+        return FrameResult(
+            precision=np.zeros((top_k, len(coefs))),
+            grasps=g[:0],
+            min_friction=np.zeros(0),
+            collision=np.zeros(0, bool),
+            empty=np.zeros(0, bool),
+            object_index=np.zeros(0, np.int64),
+            num_input=num_input,
+            num_after_nms=num_after_nms,
+        )
 
     posed = scene.posed_points()
-    f = split_grasp_array(g)
-    owner = assign_objects(f.translation, posed)
+    owner = assign_objects(split_grasp_array(g).translation, posed)
     rows = select_top(g[:, COL_SCORE], owner, len(posed), top_k, per_object)
     g, owner = g[rows], owner[rows]
     f = split_grasp_array(g)
-
-    cloud = list(posed)
-    if table == "points" and scene.table_points is not None:
-        # one pass over the ~94k table points keeps only those that can fall in some object's crop box
-        models = np.concatenate(posed)
-        lo, hi = models.min(axis=0) - CROP_MARGIN, models.max(axis=0) + CROP_MARGIN
-        tp = scene.table_points
-        cloud.append(tp[np.all((tp > lo) & (tp < hi), axis=1)])
-    cloud = np.concatenate(cloud)
+    cloud = _collision_cloud(scene, posed, table)
     collision = np.zeros(len(g), bool)
     empty = np.zeros(len(g), bool)
     min_friction = np.full(len(g), -1.0)
     for i in np.unique(owner):
         sel = np.flatnonzero(owner == i)
-        lo, hi = posed[i].min(axis=0) - CROP_MARGIN, posed[i].max(axis=0) + CROP_MARGIN
-        crop = cloud[np.all((cloud > lo) & (cloud < hi), axis=1)]
-        check = check_points(crop, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper)
-        collision[sel] = check.collision
-        empty[sel] = check.empty
-        if table == "plane" and scene.table_plane is not None:
-            collision[sel] |= check_plane(
-                scene.table_plane, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper
-            )
-        ok = sel[~(collision[sel] | empty[sel])]
-        if len(ok):
-            # graspnetAPI's Dex-Net grasp: centre t + depth·R[:, 0] moved by the float32 inverse of the
-            # (float32) pose, closing axis R[:, 1] rotated by the pose's transpose
-            pose = scene.poses[i]
-            inv = np.linalg.inv(pose.astype(np.float32)).astype(np.float64)
-            centers = f.translation[ok] + f.depth[ok, None] * f.rotation[ok, :, 0]
-            centers = centers @ inv[:3, :3].T + inv[:3, 3]
-            axes = f.rotation[ok, :, 1] @ pose[:3, :3]
-            min_friction[ok], _, _ = min_friction_at(
-                scene.objects[i].contact_surface(contacts), centers, axes, f.width[ok], coefs
-            )
+        collision[sel], empty[sel], min_friction[sel] = _score_object(scene, i, posed[i], cloud, f, sel, table,
+                                                                      contacts, gripper, coefs)
 
     rank = np.argsort(-g[:, COL_SCORE], kind="stable")
     return FrameResult(
@@ -194,3 +158,56 @@ def evaluate_frame(
         num_input=num_input,
         num_after_nms=num_after_nms,
     )
+
+
+def _check_options(scene: SceneGeometry, top_k: int, table: str, contacts: str) -> None:
+    if top_k < 1:
+        raise UserError(f"top_k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
+    if table not in TABLE_MODES:
+        raise UserError(f"table mode {table!r} is unknown; use one of {', '.join(TABLE_MODES)}")
+    if contacts not in CONTACT_MODES:
+        raise UserError(f"contact backend {contacts!r} is unknown; use sdf (graspnetAPI's) or mesh (exact raycasts)")
+    if len(scene.objects) == 0:
+        raise UserError(f"{scene.name}: the frame has no objects to evaluate against")
+
+
+def _collision_cloud(scene: SceneGeometry, posed: list[np.ndarray], table: str) -> np.ndarray:
+    """The points a gripper may hit: every posed model point, plus the table grid's points near the objects."""
+    cloud = list(posed)
+    if table == "points" and scene.table_points is not None:
+        # one pass over the ~94k table points keeps only those that can fall in some object's crop box
+        models = np.concatenate(posed)
+        lo, hi = models.min(axis=0) - CROP_MARGIN, models.max(axis=0) + CROP_MARGIN
+        tp = scene.table_points
+        cloud.append(tp[np.all((tp > lo) & (tp < hi), axis=1)])
+    return np.concatenate(cloud)
+
+
+def _score_object(scene: SceneGeometry, i: int, posed_i: np.ndarray, cloud: np.ndarray, f: GraspFields,
+                  sel: np.ndarray, table: str, contacts: str, gripper: GripperModel,
+                  coefs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(collision, empty, min_friction) of the grasps `sel` of object `i`: gripper check against the cloud cropped
+    to the object's box ± 5 cm (and the table plane), then force closure for those that pass (−1 otherwise)."""
+    lo, hi = posed_i.min(axis=0) - CROP_MARGIN, posed_i.max(axis=0) + CROP_MARGIN
+    crop = cloud[np.all((cloud > lo) & (cloud < hi), axis=1)]
+    check = check_points(crop, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper)
+    collision = check.collision.copy()
+    if table == "plane" and scene.table_plane is not None:
+        collision |= check_plane(
+            scene.table_plane, f.rotation[sel], f.translation[sel], f.width[sel], f.depth[sel], gripper
+        )
+    min_friction = np.full(len(sel), -1.0)
+    passed = ~(collision | check.empty)
+    ok = sel[passed]
+    if len(ok):
+        # graspnetAPI's Dex-Net grasp: centre t + depth·R[:, 0] moved by the float32 inverse of the
+        # (float32) pose, closing axis R[:, 1] rotated by the pose's transpose
+        pose = scene.poses[i]
+        inv = np.linalg.inv(pose.astype(np.float32)).astype(np.float64)
+        centers = f.translation[ok] + f.depth[ok, None] * f.rotation[ok, :, 0]
+        centers = centers @ inv[:3, :3].T + inv[:3, 3]
+        axes = f.rotation[ok, :, 1] @ pose[:3, :3]
+        min_friction[passed], _, _ = min_friction_at(
+            scene.objects[i].contact_surface(contacts), centers, axes, f.width[ok], coefs
+        )
+    return collision, check.empty, min_friction
