@@ -49,18 +49,28 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     import matplotlib.pyplot as plt
     import open3d as o3d
 
-    from modfl.grasp.geometry import ANGLE_BINS, DEPTH_BINS, generate_views, viewpoint_params_to_matrix
-    from modfl.grasp.reader import GraspNetFrames
-    from modfl.grasp.synth.scene import object_color
-
     root, out_dir = Path(root), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = layout.frame_paths(root, scene_id, camera, 0)
     depth = load_png(paths["depth"], np.uint16)
-    seg = load_png(paths["label"], np.uint8)
-    rgb = load_png(paths["rgb"], np.uint8)
-    written = []
+    return [
+        _depth_figure(plt, depth, load_png(paths["label"], np.uint8), load_png(paths["rgb"], np.uint8),
+                      out_dir / "data_scene_depth.png"),
+        _cloud_figure(plt, root, scene_id, camera, seed, out_dir / "data_scene_cloud.png"),
+        _grasps_figure(plt, o3d, root, scene_id, camera, paths, depth.shape, n_grasps, seed,
+                       out_dir / "data_scene_grasps.png"),
+    ]
 
+
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _depth_figure(plt, depth: np.ndarray, seg: np.ndarray, rgb: np.ndarray, path: Path) -> Path:
+    """The noisy depth, the label image and the RGB of a frame, side by side."""
     fig, ax = plt.subplots(1, 3, figsize=(15, 3.2))
     d = np.where(depth > 0, depth / 1000.0, np.nan)
     im = ax[0].imshow(d, cmap="viridis")
@@ -72,10 +82,13 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     ax[2].set_title("rgb (shaded, for completeness)")
     for a in ax:
         a.axis("off")
-    fig.tight_layout()
-    written.append(out_dir / "data_scene_depth.png")
-    fig.savefig(written[-1], dpi=90)
-    plt.close(fig)
+    return _save(plt, fig, path)
+
+
+def _cloud_figure(plt, root: Path, scene_id: int, camera: str, seed: int, path: Path) -> Path:
+    """The sampled point cloud of frame 0 (what the model sees), coloured by object."""
+    from modfl.grasp.reader import GraspNetFrames
+    from modfl.grasp.synth.scene import object_color
 
     s = GraspNetFrames(root, scene_ids=[scene_id], camera=camera, num_points=20000, labels=False).load_frame(
         scene_id, 0, np.random.default_rng(seed))
@@ -90,19 +103,17 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     a3.set_ylabel("y [m]")
     a3.set_zlabel("z [m]")
     a3.set_title("sampled cloud (20000 points, workspace mask) coloured by object")
-    fig.tight_layout()
-    written.append(out_dir / "data_scene_cloud.png")
-    fig.savefig(written[-1], dpi=90)
-    plt.close(fig)
+    return _save(plt, fig, path)
 
-    # ---- a few labelled grasps, raycast with the scene from camera 0
+
+def _grasps_figure(plt, o3d, root: Path, scene_id: int, camera: str, paths: dict, shape: tuple[int, int],
+                   n_grasps: int, seed: int, path: Path) -> Path:
+    """A few collision-free labelled grasps as gripper boxes, raycast with the scene from camera 0."""
+    from modfl.grasp.synth.scene import object_color
+
     meta = load_mat(paths["meta"])
-    K = meta["intrinsic_matrix"]
-    poses = meta["poses"]
-    ids = (meta["cls_indexes"].reshape(-1) - 1).astype(int)
     coll = load_npz(layout.collision_label_path(root, scene_id))
     rng = np.random.default_rng(seed)
-    views = generate_views(300)
     rs = o3d.t.geometry.RaycastingScene()
     colors = {}
 
@@ -114,17 +125,38 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     T_tc = np.linalg.inv(cam_to_table)  # table -> camera 0
     tv = np.array([[x, y, 0.0] for y in (-0.6, 0.6) for x in (-0.6, 0.6)])
     add(tv @ T_tc[:3, :3].T + T_tc[:3, 3], np.array([[0, 1, 2], [1, 3, 2]]), np.array([0.7, 0.7, 0.7]))
+    grasp_list = _labelled_grasps(root, meta, coll, lambda v, f, oid: add(v, f, object_color(oid)))
+    chosen = _one_per_object(grasp_list, rng, n_grasps)
+    for gv, gf in _grasp_meshes(grasp_list, chosen):
+        add(gv, gf, np.array([0.9, 0.1, 0.1]))
+    img = _shaded_image(o3d, rs, colors, meta["intrinsic_matrix"], shape)
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    ax.imshow(np.clip(img, 0, 1))
+    ax.set_title(f"scene {scene_id}: {len(chosen)} collision-free labelled grasps (mu <= 0.4) as gripper boxes")
+    ax.axis("off")
+    return _save(plt, fig, path)
+
+
+def _labelled_grasps(root: Path, meta: dict, coll: dict, add_object) -> list[tuple]:
+    """Every collision-free (`coll`: the scene's collision labels) labelled grasp with mu <= 0.4 of the frame's
+    objects; `add_object(v, f, obj_id)` gets each object's posed mesh on the way."""
+    poses = meta["poses"]
+    ids = (meta["cls_indexes"].reshape(-1) - 1).astype(int)
     grasp_list = []
     for i, oid in enumerate(ids):
         v, f = _read_obj(layout.model_dir(root, oid) / "textured.obj")
         P = poses[:, :, i]
-        add(v @ P[:, :3].T + P[:, 3], f, object_color(int(oid)))
+        add_object(v @ P[:, :3].T + P[:, 3], f, int(oid))
         lab = load_npz(layout.object_label_path(root, oid))
         mu, width = lab["scores"], lab["offsets"][..., 2]
         good = (mu > 0) & (mu <= 0.4) & ~coll[f"arr_{i}"]
         for p_i, v_i, a_i, d_i in np.argwhere(good):
             grasp_list.append((i, p_i, v_i, a_i, d_i, lab["points"][p_i], width[p_i, v_i, a_i, d_i], P))
-    # one grasp per object keeps the picture readable
+    return grasp_list
+
+
+def _one_per_object(grasp_list: list[tuple], rng: np.random.Generator, n_grasps: int) -> list[int]:
+    """Up to `n_grasps` grasps in a random order, one per object (it keeps the picture readable)."""
     seen_obj, chosen = set(), []
     for j in rng.permutation(len(grasp_list)) if grasp_list else []:
         if grasp_list[j][0] not in seen_obj:
@@ -132,15 +164,26 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
             chosen.append(j)
         if len(chosen) >= n_grasps:
             break
+    return chosen
+
+
+def _grasp_meshes(grasp_list: list[tuple], chosen: list[int]):
+    from modfl.grasp.geometry import ANGLE_BINS, DEPTH_BINS, generate_views, viewpoint_params_to_matrix
+
+    views = generate_views(300)
     for j in chosen:
         i, p_i, v_i, a_i, d_i, pt, w, P = grasp_list[j]
         R_obj = viewpoint_params_to_matrix(-views[v_i], ANGLE_BINS[a_i])
         R = P[:, :3] @ R_obj
         t = P[:, :3] @ pt + P[:, 3]
-        gv, gf = gripper_mesh(R, t, float(w), float(DEPTH_BINS[d_i]))
-        add(gv, gf, np.array([0.9, 0.1, 0.1]))
-    h, w_img = depth.shape
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(np.array(K.tolist(), dtype=np.float64)), o3d.core.Tensor(np.eye(4)), w_img, h)
+        yield gripper_mesh(R, t, float(w), float(DEPTH_BINS[d_i]))
+
+
+def _shaded_image(o3d, rs, colors: dict, K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) picture of the raycast scene from a pinhole camera at the origin, each geometry in its colour."""
+    h, w_img = shape
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(np.array(K.tolist(), dtype=np.float64)), o3d.core.Tensor(np.eye(4)), w_img, h)
     hit = rs.cast_rays(rays)
     gid = hit["geometry_ids"].numpy()
     nrm = hit["primitive_normals"].numpy()
@@ -151,15 +194,7 @@ def render_figures(root: str | Path, out_dir: str | Path, scene_id: int = 0, cam
     for g, c in colors.items():
         m = gid == g
         img[m] = np.asarray(c) * shade[m, None]
-    fig, ax = plt.subplots(figsize=(8, 4.8))
-    ax.imshow(np.clip(img, 0, 1))
-    ax.set_title(f"scene {scene_id}: {len(chosen)} collision-free labelled grasps (mu <= 0.4) as gripper boxes")
-    ax.axis("off")
-    fig.tight_layout()
-    written.append(out_dir / "data_scene_grasps.png")
-    fig.savefig(written[-1], dpi=90)
-    plt.close(fig)
-    return written
+    return img
 
 
 def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
