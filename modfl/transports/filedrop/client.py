@@ -105,124 +105,157 @@ def client_step(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData,
     config, names = read_config(layout, bundle.federation, bundle.server_key)
     if bundle.client not in names:
         raise UserError(f"client {bundle.client!r} is not in federation {bundle.federation}'s client list")
-    state_dir = Path(state_dir)
-    state_dir.mkdir(parents=True, exist_ok=True)
-    spath = state_dir / STATE_FILE
-    done: list[str] = []
-    saved: dict | None = None
-    if spath.exists():
-        saved, meta = load_tensors(spath)
-        if meta.get("federation") != bundle.federation or meta.get("client") != bundle.client:
-            raise UserError(f"{spath}: the state of another federation or client; use a state directory per client "
-                            "and federation")
-        done = json.loads(meta.get("done", "[]"))
-    handled = set(done)
-    built: list[ClientNode] = []
-
-    def get_node() -> ClientNode:
-        # built only when an event needs it: a step with nothing new (the usual --watch poll) reads no data and
-        # builds no model
-        if not built:
-            node = build_node(config, data, device)
-            if saved is not None:
-                node.receive(saved)
-            if node.num_samples > bundle.samples:
-                raise UserError(f"this client holds {node.num_samples} samples but enrolled with {bundle.samples}; "
-                                "the server would refuse its updates (re-enrol with the right --samples)")
-            built.append(node)
-        return built[0]
-    report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [], "models": [],
-                              "waiting": None}
-    me, fed = bundle.client, bundle.federation
-
-    def current_state() -> dict[str, torch.Tensor]:
-        # what the state file holds unless this step changed it: answering an evaluation request needs no model build
-        return get_node().state if built or saved is None else saved
-
-    def save() -> None:
-        save_tensors(spath, current_state(), {"federation": fed, "client": me, "done": json.dumps(done),
-                                              "format": "modfl-drop-client-state-1"})
-
+    step = _Step(bundle, layout, config, Path(state_dir), data, device, log)
     events = _client_events(layout)
     for r, p in events:
         if p == _EVAL:
-            if not _answer_evaluation(layout, bundle, r, f"r{r:04d}:evaluate" in handled, (r, p) == events[-1],
-                                      current_state, report, log):
+            if not step.evaluation(r, (r, p) == events[-1]):
                 break
-            if f"r{r:04d}:evaluate" not in handled:
-                done.append(f"r{r:04d}:evaluate")
-                handled.add(f"r{r:04d}:evaluate")
-                save()
             continue
         tag = f"r{r:04d}-p{p}"
-        wpath = layout.work_path(r, p)
-        if f"{tag}:work" not in handled:
-            try:
-                work = open_message(wpath, bundle.server_key, {"federation": fed, "kind": "work", "sender": SERVER,
-                                                               "round": r, "phase": p, "base": None})
-            except Incomplete:
-                report["waiting"] = f"work of round {r} phase {p} (still syncing)"
-                break
-            except Rejected as e:
-                # never train on what the server did not sign; the server (or an operator) must fix the drop
-                raise UserError(f"{wpath}: refused ({e.reason}); not training on it") from None
-            body = work.body
-            closed = me in body["clients"] and _closed(layout, bundle, r, p)
-            if closed:
-                # the phase closed without this client (it was offline past the deadline): an update now would be
-                # ignored, so do not spend the robot's time on it; the download still matters (later phases build on
-                # it, e.g. the partial phase's w^(r+1/2)), and the broadcast applied next brings the client back in step
-                get_node().receive({k: v.clone() for k, v in work.tensors.items()})
-                report["skipped"].append(tag)
-                log(f"{me}: round {r} phase {p} closed without this client; caught up without training")
-            elif me in body["clients"]:
-                w = PhaseWork(r, p, work.phase_name, (get_node().client_id,), {k: v.clone() for k, v in work.tensors.items()},
-                              tuple(body["train_modules"]),
-                              None if body["train_keys"] is None else tuple(body["train_keys"]),
-                              tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
-                # always train: the client's own state must advance as training leaves it (what the broadcast does
-                # not overwrite stays local), also when this is a redo after a kill
-                reply = get_node().work(w)
-                sent = state_dir / "sent" / f"{tag}.update.safetensors"
-                upd = _kept_update(sent, work.digest)
-                if upd is None:
-                    metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
-                    upd = pack("update", reply.update, {"federation": fed, "round": r, "phase": p,
-                                                        "phase_name": work.phase_name, "sender": me,
-                                                        "base": work.digest,
-                                                        "body": {"samples": reply.num_samples,
-                                                                 "seconds": reply.seconds, "metrics": metrics}},
-                               bundle.key)
-                    # keep a copy: until the phase closes, a lost or quarantined upload is published again
-                    sent.parent.mkdir(parents=True, exist_ok=True)
-                    publish(sent, upd)
-                _publish_update(layout, me, r, p, upd)
-                report["trained"].append(tag)
-                log(f"{me}: trained round {r} phase {p} ({work.phase_name}), update published")
-            done.append(f"{tag}:work")
-            handled.add(f"{tag}:work")
-            save()
-        if f"{tag}:broadcast" not in handled:
-            bpath = layout.broadcast_path(r, p)
-            try:
-                bc = open_message(bpath, bundle.server_key, {"federation": fed, "kind": "broadcast", "sender": SERVER,
-                                                             "round": r, "phase": p, "base": None})
-            except Incomplete:
-                sent = state_dir / "sent" / f"{tag}.update.safetensors"
-                if sent.exists() and _publish_update(layout, me, r, p, sent.read_bytes()):
-                    log(f"{me}: published round {r} phase {p}'s update again (it was missing from the drop)")
-                report["waiting"] = f"the end of round {r} phase {p}"
-                break
-            except Rejected as e:
-                raise UserError(f"{bpath}: refused ({e.reason}); not applying it") from None
-            if me in bc.body["clients"]:
-                get_node().receive({k: v.clone() for k, v in bc.tensors.items()})
-                report["applied"].append(tag)
-            done.append(f"{tag}:broadcast")
-            handled.add(f"{tag}:broadcast")
-            save()
-            (state_dir / "sent" / f"{tag}.update.safetensors").unlink(missing_ok=True)
-    return report
+        if f"{tag}:work" not in step.handled and not step.work(r, p, tag):
+            break
+        if f"{tag}:broadcast" not in step.handled and not step.broadcast(r, p, tag):
+            break
+    return step.report
+
+
+class _Step:
+    """One step of a client: its bundle and drop, the events it has handled (kept in the state file with the model's
+    tensors), the report, and the client node, built only when an event needs it."""
+
+    def __init__(self, bundle: Bundle, layout: DropLayout, config: dict, state_dir: Path, data: ClientData,
+                 device: str, log):
+        self.bundle, self.layout, self.config, self.data, self.device, self.log = (bundle, layout, config, data,
+                                                                                  device, log)
+        self.me, self.fed = bundle.client, bundle.federation
+        self.state_dir = state_dir
+        state_dir.mkdir(parents=True, exist_ok=True)
+        self.spath = state_dir / STATE_FILE
+        self.done: list[str] = []
+        self.saved: dict | None = None
+        if self.spath.exists():
+            self.saved, meta = load_tensors(self.spath)
+            if meta.get("federation") != bundle.federation or meta.get("client") != bundle.client:
+                raise UserError(f"{self.spath}: the state of another federation or client; use a state directory per "
+                                "client and federation")
+            self.done = json.loads(meta.get("done", "[]"))
+        self.handled = set(self.done)
+        self._node: ClientNode | None = None
+        self.report: dict[str, Any] = {"client": bundle.client, "trained": [], "applied": [], "skipped": [],
+                                       "models": [], "waiting": None}
+
+    def node(self) -> ClientNode:
+        # built only when an event needs it: a step with nothing new (the usual --watch poll) reads no data and
+        # builds no model
+        if self._node is None:
+            node = build_node(self.config, self.data, self.device)
+            if self.saved is not None:
+                node.receive(self.saved)
+            if node.num_samples > self.bundle.samples:
+                raise UserError(f"this client holds {node.num_samples} samples but enrolled with "
+                                f"{self.bundle.samples}; the server would refuse its updates (re-enrol with the right "
+                                "--samples)")
+            self._node = node
+        return self._node
+
+    def current_state(self) -> dict[str, torch.Tensor]:
+        # what the state file holds unless this step changed it: answering an evaluation request needs no model build
+        return self.node().state if self._node is not None or self.saved is None else self.saved
+
+    def mark(self, event: str) -> None:
+        """Record `event` as handled, in the state file with the current tensors."""
+        self.done.append(event)
+        self.handled.add(event)
+        save_tensors(self.spath, self.current_state(), {"federation": self.fed, "client": self.me,
+                                                        "done": json.dumps(self.done),
+                                                        "format": "modfl-drop-client-state-1"})
+
+    def sent_path(self, tag: str) -> Path:
+        return self.state_dir / "sent" / f"{tag}.update.safetensors"
+
+    def evaluation(self, r: int, last: bool) -> bool:
+        """Answer round r's evaluation request (see `_answer_evaluation`); False: wait."""
+        event = f"r{r:04d}:evaluate"
+        if not _answer_evaluation(self.layout, self.bundle, r, event in self.handled, last, self.current_state,
+                                  self.report, self.log):
+            return False
+        if event not in self.handled:
+            self.mark(event)
+        return True
+
+    def work(self, r: int, p: int, tag: str) -> bool:
+        """Handle the work file of phase (r, p): train and publish the update, or catch up; False: wait."""
+        wpath = self.layout.work_path(r, p)
+        try:
+            work = open_message(wpath, self.bundle.server_key, {"federation": self.fed, "kind": "work",
+                                                                "sender": SERVER, "round": r, "phase": p,
+                                                                "base": None})
+        except Incomplete:
+            self.report["waiting"] = f"work of round {r} phase {p} (still syncing)"
+            return False
+        except Rejected as e:
+            # never train on what the server did not sign; the server (or an operator) must fix the drop
+            raise UserError(f"{wpath}: refused ({e.reason}); not training on it") from None
+        named = self.me in work.body["clients"]
+        if named and _closed(self.layout, self.bundle, r, p):
+            # the phase closed without this client (it was offline past the deadline): an update now would be
+            # ignored, so do not spend the robot's time on it; the download still matters (later phases build on
+            # it, e.g. the partial phase's w^(r+1/2)), and the broadcast applied next brings the client back in step
+            self.node().receive({k: v.clone() for k, v in work.tensors.items()})
+            self.report["skipped"].append(tag)
+            self.log(f"{self.me}: round {r} phase {p} closed without this client; caught up without training")
+        elif named:
+            self.train(r, p, tag, work)
+        self.mark(f"{tag}:work")
+        return True
+
+    def train(self, r: int, p: int, tag: str, work) -> None:
+        """Train on the work and publish the signed update (the one kept from a killed step, if any)."""
+        body = work.body
+        w = PhaseWork(r, p, work.phase_name, (self.node().client_id,), {k: v.clone() for k, v in work.tensors.items()},
+                      tuple(body["train_modules"]), None if body["train_keys"] is None else tuple(body["train_keys"]),
+                      tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
+        # always train: the client's own state must advance as training leaves it (what the broadcast does
+        # not overwrite stays local), also when this is a redo after a kill
+        reply = self.node().work(w)
+        sent = self.sent_path(tag)
+        upd = _kept_update(sent, work.digest)
+        if upd is None:
+            metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
+            upd = pack("update", reply.update, {"federation": self.fed, "round": r, "phase": p,
+                                                "phase_name": work.phase_name, "sender": self.me, "base": work.digest,
+                                                "body": {"samples": reply.num_samples, "seconds": reply.seconds,
+                                                         "metrics": metrics}},
+                       self.bundle.key)
+            # keep a copy: until the phase closes, a lost or quarantined upload is published again
+            sent.parent.mkdir(parents=True, exist_ok=True)
+            publish(sent, upd)
+        _publish_update(self.layout, self.me, r, p, upd)
+        self.report["trained"].append(tag)
+        self.log(f"{self.me}: trained round {r} phase {p} ({work.phase_name}), update published")
+
+    def broadcast(self, r: int, p: int, tag: str) -> bool:
+        """Apply the broadcast that closes phase (r, p) if it names this client; False: wait (the update is
+        published again if the drop lost it)."""
+        bpath = self.layout.broadcast_path(r, p)
+        try:
+            bc = open_message(bpath, self.bundle.server_key, {"federation": self.fed, "kind": "broadcast",
+                                                              "sender": SERVER, "round": r, "phase": p, "base": None})
+        except Incomplete:
+            sent = self.sent_path(tag)
+            if sent.exists() and _publish_update(self.layout, self.me, r, p, sent.read_bytes()):
+                self.log(f"{self.me}: published round {r} phase {p}'s update again (it was missing from the drop)")
+            self.report["waiting"] = f"the end of round {r} phase {p}"
+            return False
+        except Rejected as e:
+            raise UserError(f"{bpath}: refused ({e.reason}); not applying it") from None
+        if self.me in bc.body["clients"]:
+            self.node().receive({k: v.clone() for k, v in bc.tensors.items()})
+            self.report["applied"].append(tag)
+        self.mark(f"{tag}:broadcast")
+        self.sent_path(tag).unlink(missing_ok=True)
+        return True
 
 
 def _client_events(layout: DropLayout) -> list[tuple[int, int]]:
