@@ -465,56 +465,10 @@ def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping
     fd, size, meta, entries, offsets, start = _open_checked(path, limits)
     try:
         try:
-            if not _keys.verify(verify_key, meta["signature"], _signed_bytes(meta)):
-                raise Rejected(f"signature does not verify with the key of {str(expect.get('sender'))[:40]!r} "
-                               f"(forged, altered, or signed by someone else)")
-            _check_expect(meta, expect)
-            for k in ("round", "phase"):
-                if not (meta[k].isdigit() and meta[k].isascii()):
-                    raise Rejected(f"{k} {meta[k][:20]!r} is not a decimal number")
-            try:
-                body = json.loads(meta["body"], parse_constant=_reject_constant)
-            except ValueError:
-                raise Rejected("body is not valid JSON") from None
-            if not isinstance(body, dict):
-                raise Rejected("body is not a JSON object")
+            body = _verified_body(meta, verify_key, expect)
             if spec is not None:
-                want = _normalise_spec(spec)
-                if set(want) != set(entries):
-                    missing, extra = sorted(set(want) - set(entries)), sorted(set(entries) - set(want))
-                    raise Rejected(f"tensor names differ from the expected ones (missing {missing[:5]}"
-                                   f"{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}"
-                                   f"{'...' if len(extra) > 5 else ''})")
-                for n, (dt, shape) in want.items():
-                    if entries[n] != (dt, shape):
-                        raise Rejected(f"tensor {n!r} is {entries[n][0]}{list(entries[n][1])}, "
-                                       f"expected {dt}{list(shape)}")
-            data_len = size - start
-            # torch.empty, not bytearray: no zero-fill, and memory the allocator hands back between messages is reused
-            # instead of freshly mapped and faulted in page by page (a server reads one such buffer per update)
-            buf = torch.empty(data_len, dtype=torch.uint8)
-            view = memoryview(buf.numpy()) if data_len else memoryview(b"")
-            if data_len:
-                _read_exact(fd, data_len, view)
-            if os.read(fd, 1):
-                raise Rejected("file grew while being read (appended data)")
-            got = _digest_entries((n, dt, shape, view[offsets[n][0]:offsets[n][1]])
-                                  for n, (dt, shape) in entries.items())
-            if got != meta["payload"]:
-                raise Rejected("payload digest mismatch: tensor data altered or corrupted")
-            tensors = {}
-            for n in sorted(entries):
-                dt, shape = entries[n]
-                b, e = offsets[n]
-                count = (e - b) // _ITEMSIZE[dt]
-                # views of the buffer (no copy); offsets are aligned to the element size (canonical layout)
-                t = buf[b:e].view(DTYPES[dt]) if count else torch.empty(0, dtype=DTYPES[dt])
-                tensors[n] = t.reshape(shape)
-            for dt, (b, e) in _dtype_runs(entries, offsets).items():
-                run = buf[b:e].view(DTYPES[dt])
-                if not _all_finite(run):
-                    bad = next(n for n in sorted(entries) if entries[n][0] == dt and not _all_finite(tensors[n]))
-                    raise Rejected(f"tensor {bad!r} has non-finite values (NaN or Inf)")
+                _check_spec(spec, entries)
+            tensors = _read_tensors(fd, size - start, meta, entries, offsets)
         except Rejected as e:
             raise Rejected(e.reason if e.reason.startswith(path.name) else f"{path.name}: {e.reason}") from None
     finally:
@@ -522,3 +476,66 @@ def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping
     return Message(kind=meta["kind"], federation=meta["federation"], round=int(meta["round"]), phase=int(meta["phase"]),
                    phase_name=meta["phase_name"], sender=meta["sender"], base=meta["base"], payload=meta["payload"],
                    body=body, tensors=tensors, digest=_digest_of_meta(meta), path=path, nbytes=size, metadata=dict(meta))
+
+
+def _verified_body(meta: Mapping[str, str], verify_key: _keys.Ed25519PublicKey, expect: Mapping[str, Any]) -> dict:
+    """The message's JSON body, once its signature and header are what `expect` asks (else Rejected)."""
+    if not _keys.verify(verify_key, meta["signature"], _signed_bytes(meta)):
+        raise Rejected(f"signature does not verify with the key of {str(expect.get('sender'))[:40]!r} "
+                       f"(forged, altered, or signed by someone else)")
+    _check_expect(meta, expect)
+    for k in ("round", "phase"):
+        if not (meta[k].isdigit() and meta[k].isascii()):
+            raise Rejected(f"{k} {meta[k][:20]!r} is not a decimal number")
+    try:
+        body = json.loads(meta["body"], parse_constant=_reject_constant)
+    except ValueError:
+        raise Rejected("body is not valid JSON") from None
+    if not isinstance(body, dict):
+        raise Rejected("body is not a JSON object")
+    return body
+
+
+def _check_spec(spec: Mapping[str, Any], entries: Mapping[str, tuple]) -> None:
+    want = _normalise_spec(spec)
+    if set(want) != set(entries):
+        missing, extra = sorted(set(want) - set(entries)), sorted(set(entries) - set(want))
+        raise Rejected(f"tensor names differ from the expected ones (missing {missing[:5]}"
+                       f"{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}"
+                       f"{'...' if len(extra) > 5 else ''})")
+    for n, (dt, shape) in want.items():
+        if entries[n] != (dt, shape):
+            raise Rejected(f"tensor {n!r} is {entries[n][0]}{list(entries[n][1])}, "
+                           f"expected {dt}{list(shape)}")
+
+
+def _read_tensors(fd: int, data_len: int, meta: Mapping[str, str], entries: Mapping[str, tuple],
+                  offsets: Mapping[str, tuple[int, int]]) -> dict[str, torch.Tensor]:
+    """The payload's tensors, read from `fd` into one buffer and viewed without a copy, once its digest matches the
+    signed one and every value is finite (else Rejected)."""
+    # torch.empty, not bytearray: no zero-fill, and memory the allocator hands back between messages is reused
+    # instead of freshly mapped and faulted in page by page (a server reads one such buffer per update)
+    buf = torch.empty(data_len, dtype=torch.uint8)
+    view = memoryview(buf.numpy()) if data_len else memoryview(b"")
+    if data_len:
+        _read_exact(fd, data_len, view)
+    if os.read(fd, 1):
+        raise Rejected("file grew while being read (appended data)")
+    got = _digest_entries((n, dt, shape, view[offsets[n][0]:offsets[n][1]])
+                          for n, (dt, shape) in entries.items())
+    if got != meta["payload"]:
+        raise Rejected("payload digest mismatch: tensor data altered or corrupted")
+    tensors = {}
+    for n in sorted(entries):
+        dt, shape = entries[n]
+        b, e = offsets[n]
+        count = (e - b) // _ITEMSIZE[dt]
+        # views of the buffer (no copy); offsets are aligned to the element size (canonical layout)
+        t = buf[b:e].view(DTYPES[dt]) if count else torch.empty(0, dtype=DTYPES[dt])
+        tensors[n] = t.reshape(shape)
+    for dt, (b, e) in _dtype_runs(entries, offsets).items():
+        run = buf[b:e].view(DTYPES[dt])
+        if not _all_finite(run):
+            bad = next(n for n in sorted(entries) if entries[n][0] == dt and not _all_finite(tensors[n]))
+            raise Rejected(f"tensor {bad!r} has non-finite values (NaN or Inf)")
+    return tensors
