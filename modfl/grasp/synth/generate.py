@@ -227,31 +227,66 @@ def _quat_wxyz(R: np.ndarray) -> np.ndarray:
 
 def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
     """Place, render and label one scene; write its frames, collision, economic and graspness files."""
-    from modfl.grasp.economic import economic_labels, frame_graspness, object_point_graspness
-    from modfl.grasp.synth.labels import grasp_rotations, gripper_collisions
-    from modfl.grasp.synth.library import voxel_downsample
-    from modfl.grasp.synth.scene import kinect_noise, place_objects, render, sample_cameras
+    from modfl.grasp.synth.scene import place_objects, sample_cameras
 
     _seed_o3d(p.seed * 100003 + scene_id)
     rng = np.random.default_rng([p.seed, 17, scene_id])
     chosen = _scene_objects(p, split, rng)
-    objs = [_library_object(p, i) for i in chosen]
-    lay = place_objects(objs, rng)
+    lay = place_objects([_library_object(p, i) for i in chosen], rng)
     if not lay.obj_ids:
         raise RuntimeError(f"scene {scene_id}: no object could be placed")
     ids = lay.obj_ids
     objs = [_library_object(p, i) for i in ids]
-    sdir = layout.scene_dir(root, scene_id)
-    atomic_write_bytes(sdir / "object_id_list.txt", "".join(f"{i}\n" for i in ids).encode())
+    atomic_write_bytes(layout.scene_dir(root, scene_id) / "object_id_list.txt", "".join(f"{i}\n" for i in ids).encode())
+    labels, obj_graspness = _write_scene_labels(p, root, scene_id, objs, ids, lay.poses)
 
-    # ---- scene collision labels (table frame): self-collision from the library, then the table and the others
+    # ---- cameras and frames
+    K = camera_intrinsics(p)
+    cams = sample_cameras(p.views, rng)  # camera -> table
+    cam0_wrt_table = cams[0]
+    camera_poses = np.einsum("ij,njk->nik", np.linalg.inv(cam0_wrt_table), cams)
+    cdir = layout.camera_dir(root, scene_id, p.camera)
+    save_npy(cdir / "camK.npy", K)
+    save_npy(cdir / "camera_poses.npy", camera_poses)
+    save_npy(cdir / "cam0_wrt_table.npy", cam0_wrt_table)
+    scene = _FrameScene(
+        triangles=[o.triangles for o in objs], ids=ids, poses=lay.poses,
+        posed_vertices=[o.vertices @ T[:3, :3].T + T[:3, 3] for o, T in zip(objs, lay.poses)], K=K,
+        label_points=np.concatenate([l["points"] @ T[:3, :3].T + T[:3, 3] for l, T in zip(labels, lay.poses)]),
+        graspness=obj_graspness)
+    for ann in range(p.views):
+        _write_frame(p, root, scene_id, ann, scene, cams[ann], cam0_wrt_table @ camera_poses[ann], rng)
+
+
+@dataclass(frozen=True)
+class _FrameScene:
+    """What every frame of a placed scene is rendered and labelled from (table frame)."""
+
+    triangles: list                 # per object
+    ids: list[int]
+    poses: np.ndarray               # (n, 4, 4) object -> table
+    posed_vertices: list            # per object, in the table frame
+    K: np.ndarray                   # the camera intrinsics
+    label_points: np.ndarray        # every object's label points, in the table frame
+    graspness: np.ndarray           # their graspness
+
+
+def _write_scene_labels(p: SynthParams, root: Path, scene_id: int, objs: list, ids: list[int],
+                        poses: np.ndarray) -> tuple[list[dict], np.ndarray]:
+    """Write the scene's collision and economic labels (table frame); returns the objects' labels and their
+    per-label-point graspness."""
+    from modfl.grasp.economic import economic_labels, object_point_graspness
+    from modfl.grasp.synth.labels import grasp_rotations, gripper_collisions
+    from modfl.grasp.synth.library import voxel_downsample
+
+    # self-collision from the library, then the table and the others
     R_grid = grasp_rotations()
     posed_clouds = []
-    for obj, T in zip(objs, lay.poses):
+    for obj, T in zip(objs, poses):
         dense, _ = _dense_samples(p, obj)
         posed_clouds.append(voxel_downsample(dense, p.collision_voxel) @ T[:3, :3].T + T[:3, 3])
     collisions, labels = [], []
-    for i, (oid, T) in enumerate(zip(ids, lay.poses)):
+    for i, (oid, T) in enumerate(zip(ids, poses)):
         lab = _object_labels(p, root, oid)
         labels.append(lab)
         pts_t = lab["points"] @ T[:3, :3].T + T[:3, 3]
@@ -266,44 +301,41 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
     save_npz(layout.collision_label_path(root, scene_id), {f"arr_{i}": c for i, c in enumerate(collisions)})
     eco = economic_labels([l["points"] for l in labels], [l["mu"] for l in labels], [l["width"] for l in labels], collisions)
     save_npz(layout.economic_label_path(root, scene_id), eco)
-    obj_graspness = np.concatenate([object_point_graspness(l["mu"], c) for l, c in zip(labels, collisions)])
+    return labels, np.concatenate([object_point_graspness(l["mu"], c) for l, c in zip(labels, collisions)])
 
-    # ---- cameras and frames
-    K = camera_intrinsics(p)
-    cams = sample_cameras(p.views, rng)  # camera -> table
-    cam0_wrt_table = cams[0]
-    camera_poses = np.einsum("ij,njk->nik", np.linalg.inv(cam0_wrt_table), cams)
-    cdir = layout.camera_dir(root, scene_id, p.camera)
-    save_npy(cdir / "camK.npy", K)
-    save_npy(cdir / "camera_poses.npy", camera_poses)
-    save_npy(cdir / "cam0_wrt_table.npy", cam0_wrt_table)
-    posed_v = [o.vertices @ T[:3, :3].T + T[:3, 3] for o, T in zip(objs, lay.poses)]
-    label_pts_table = np.concatenate([l["points"] @ T[:3, :3].T + T[:3, 3] for l, T in zip(labels, lay.poses)])
-    for ann in range(p.views):
-        r = render(posed_v, [o.triangles for o in objs], ids, cams[ann], K, p.width, p.height)
-        depth = kinect_noise(r.depth_m, r.normals_cam, K, rng)
-        # Label only pixels with a depth reading. The upstream workspace box is built from every seg>0 pixel,
-        # and a hole back-projects to the camera centre, which would stretch the box up to the camera.
-        seg = np.where(depth > 0, r.seg, 0).astype(np.uint8)
-        paths = layout.frame_paths(root, scene_id, p.camera, ann)
-        save_png(paths["rgb"], r.rgb)
-        save_png(paths["depth"], depth)
-        save_png(paths["label"], seg)
-        table_to_cam = np.linalg.inv(cam0_wrt_table @ camera_poses[ann])
-        poses_cam = np.einsum("ij,njk->nik", table_to_cam, lay.poses)
-        save_mat(paths["meta"], {
-            "poses": np.ascontiguousarray(poses_cam[:, :3, :].transpose(1, 2, 0)).astype(np.float32),
-            "cls_indexes": np.asarray(ids, dtype=np.int64)[None, :] + 1,
-            "intrinsic_matrix": K,
-            "factor_depth": np.array([[layout.FACTOR_DEPTH]]),
-        })
-        atomic_write_bytes(paths["annotation"], annotation_xml([
-            {"obj_id": oid, "pos": Tc[:3, 3], "quat_wxyz": _quat_wxyz(Tc[:3, :3])} for oid, Tc in zip(ids, poses_cam)]))
-        # graspness rows follow the reader's mask exactly (depth > 0 and the 2 cm workspace box)
-        cloud, mask = frame_cloud(depth, seg, K, layout.FACTOR_DEPTH, cam0_wrt_table @ camera_poses[ann])
-        lp_cam = label_pts_table @ table_to_cam[:3, :3].T + table_to_cam[:3, 3]
-        # float16 halves the largest per-frame file; values are in [0,1] (error < 5e-4) and loaders cast to float32
-        save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, obj_graspness).astype(np.float16))
+
+def _write_frame(p: SynthParams, root: Path, scene_id: int, ann: int, scene: _FrameScene, cam: np.ndarray,
+                 cam_wrt_table: np.ndarray, rng: np.random.Generator) -> None:
+    """Render frame `ann` from camera pose `cam` (camera -> table; `cam_wrt_table` the same camera for the
+    reader's workspace mask) and write its images, meta, annotation and graspness."""
+    from modfl.grasp.economic import frame_graspness
+    from modfl.grasp.synth.scene import kinect_noise, render
+
+    K, ids = scene.K, scene.ids
+    r = render(scene.posed_vertices, scene.triangles, ids, cam, K, p.width, p.height)
+    depth = kinect_noise(r.depth_m, r.normals_cam, K, rng)
+    # Label only pixels with a depth reading. The upstream workspace box is built from every seg>0 pixel,
+    # and a hole back-projects to the camera centre, which would stretch the box up to the camera.
+    seg = np.where(depth > 0, r.seg, 0).astype(np.uint8)
+    paths = layout.frame_paths(root, scene_id, p.camera, ann)
+    save_png(paths["rgb"], r.rgb)
+    save_png(paths["depth"], depth)
+    save_png(paths["label"], seg)
+    table_to_cam = np.linalg.inv(cam_wrt_table)
+    poses_cam = np.einsum("ij,njk->nik", table_to_cam, scene.poses)
+    save_mat(paths["meta"], {
+        "poses": np.ascontiguousarray(poses_cam[:, :3, :].transpose(1, 2, 0)).astype(np.float32),
+        "cls_indexes": np.asarray(ids, dtype=np.int64)[None, :] + 1,
+        "intrinsic_matrix": K,
+        "factor_depth": np.array([[layout.FACTOR_DEPTH]]),
+    })
+    atomic_write_bytes(paths["annotation"], annotation_xml([
+        {"obj_id": oid, "pos": Tc[:3, 3], "quat_wxyz": _quat_wxyz(Tc[:3, :3])} for oid, Tc in zip(ids, poses_cam)]))
+    # graspness rows follow the reader's mask exactly (depth > 0 and the 2 cm workspace box)
+    cloud, mask = frame_cloud(depth, seg, K, layout.FACTOR_DEPTH, cam_wrt_table)
+    lp_cam = scene.label_points @ table_to_cam[:3, :3].T + table_to_cam[:3, 3]
+    # float16 halves the largest per-frame file; values are in [0,1] (error < 5e-4) and loaders cast to float32
+    save_npy(paths["graspness"], frame_graspness(cloud[mask], lp_cam, scene.graspness).astype(np.float16))
 
 
 # ---------------------------------------------------------------- orchestration
