@@ -41,17 +41,7 @@ def build_training_labels(root: str | Path, camera: str = layout.DEFAULT_CAMERA,
         need_g = [overwrite or not p.is_file() for p in g_paths]
         if not need_eco and not any(need_g):
             continue
-        col = load_npz(layout.collision_label_path(root, s))
-        labels, collisions = [], []
-        for i, oid in enumerate(obj_ids):
-            lab = load_npz(layout.object_label_path(root, oid), {"points": (None, 3), "offsets": (None, None, None, None, 3),
-                                                                "scores": (None, None, None, None)})
-            key = f"arr_{i}"
-            if key not in col or col[key].shape != lab["scores"].shape:
-                raise DataError(f"{layout.collision_label_path(root, s)}: {key} missing or not shaped like "
-                                f"{layout.object_label_path(root, oid)} scores {lab['scores'].shape}")
-            labels.append(lab)
-            collisions.append(col[key])
+        labels, collisions = _scene_labels(root, s, obj_ids)
         if need_eco:
             eco = economic_labels([l["points"] for l in labels], [l["scores"] for l in labels],
                                   [l["offsets"][..., 2] for l in labels], collisions)
@@ -63,30 +53,51 @@ def build_training_labels(root: str | Path, camera: str = layout.DEFAULT_CAMERA,
             poses_all = load_npy(cdir / "camera_poses.npy", (None, 4, 4)) if remove_outlier else None
             cam0 = load_npy(cdir / "cam0_wrt_table.npy", (4, 4)) if remove_outlier else None
             for ann, path, need in zip(frames, g_paths, need_g):
-                if not need:
-                    continue
-                fp = layout.frame_paths(root, s, camera, ann)
-                depth = load_png(fp["depth"], np.uint16)
-                seg = load_png(fp["label"], np.uint8, shape=depth.shape)
-                meta = read_meta(fp["meta"])
-                cloud, mask = frame_cloud(depth, seg, meta["K"], meta["factor_depth"],
-                                          cam0 @ poses_all[ann] if remove_outlier else None)
-                # label points of every object, posed in this frame's camera by the meta poses (1-based cls ids)
-                order = {oid + 1: i for i, oid in enumerate(obj_ids)}
-                pts, vals = [], []
-                for j, cls in enumerate(meta["cls_indexes"]):
-                    i = order.get(int(cls))
-                    if i is None:
-                        raise DataError(f"{fp['meta']}: object {int(cls) - 1} is not in object_id_list.txt")
-                    P = meta["poses"][:, :, j].astype(np.float64)
-                    pts.append(labels[i]["points"] @ P[:, :3].T + P[:, 3])
-                    vals.append(point_g[i])
-                g = frame_graspness(cloud[mask], np.concatenate(pts), np.concatenate(vals))
-                save_npy(path, g.astype(np.float16))
-                written += 1
+                if need:
+                    fp = layout.frame_paths(root, s, camera, ann)
+                    g = _frame_graspness(fp, obj_ids, labels, point_g, cam0, poses_all, ann)
+                    save_npy(path, g.astype(np.float16))
+                    written += 1
         if on_scene is not None:
             on_scene(s)
     return written
+
+
+def _scene_labels(root: Path, s: int, obj_ids: list[int]) -> tuple[list[dict], list[np.ndarray]]:
+    """The object labels of scene s's objects and their collision masks (checked to match)."""
+    col = load_npz(layout.collision_label_path(root, s))
+    labels, collisions = [], []
+    for i, oid in enumerate(obj_ids):
+        lab = load_npz(layout.object_label_path(root, oid), {"points": (None, 3), "offsets": (None, None, None, None, 3),
+                                                            "scores": (None, None, None, None)})
+        key = f"arr_{i}"
+        if key not in col or col[key].shape != lab["scores"].shape:
+            raise DataError(f"{layout.collision_label_path(root, s)}: {key} missing or not shaped like "
+                            f"{layout.object_label_path(root, oid)} scores {lab['scores'].shape}")
+        labels.append(lab)
+        collisions.append(col[key])
+    return labels, collisions
+
+
+def _frame_graspness(fp: dict, obj_ids: list[int], labels: list[dict], point_g: list[np.ndarray],
+                     cam0: np.ndarray | None, poses_all: np.ndarray | None, ann: int) -> np.ndarray:
+    """Graspness of frame `ann`'s cloud points under the reader's mask (`cam0` None: no outlier removal)."""
+    depth = load_png(fp["depth"], np.uint16)
+    seg = load_png(fp["label"], np.uint8, shape=depth.shape)
+    meta = read_meta(fp["meta"])
+    cloud, mask = frame_cloud(depth, seg, meta["K"], meta["factor_depth"],
+                              cam0 @ poses_all[ann] if cam0 is not None else None)
+    # label points of every object, posed in this frame's camera by the meta poses (1-based cls ids)
+    order = {oid + 1: i for i, oid in enumerate(obj_ids)}
+    pts, vals = [], []
+    for j, cls in enumerate(meta["cls_indexes"]):
+        i = order.get(int(cls))
+        if i is None:
+            raise DataError(f"{fp['meta']}: object {int(cls) - 1} is not in object_id_list.txt")
+        P = meta["poses"][:, :, j].astype(np.float64)
+        pts.append(labels[i]["points"] @ P[:, :3].T + P[:, 3])
+        vals.append(point_g[i])
+    return frame_graspness(cloud[mask], np.concatenate(pts), np.concatenate(vals))
 
 
 def build_tolerance_labels(root: str | Path, scene_ids: Iterable[int], overwrite: bool = False) -> int:

@@ -144,23 +144,33 @@ def gripper_collisions(
             todo = np.nonzero((flat_cand[va] & ~hit).any(-1))[0]  # rotations with a grasp still undecided
             near = tree.query_ball_point(points[i], reach) if todo.size else []
             if len(near):
-                diff = cloud[near] - points[i]  # (K,3)
-                Rt = Rva[todo]
-                # height slab first: one matmul, and it rejects most (rotation, point) pairs
-                qz = diff @ Rt[:, :, 2].T  # (K,G')
-                k_idx, g_idx = np.nonzero(np.abs(qz) < gripper.height / 2)
-                if k_idx.size:
-                    d_sel = diff[k_idx]
-                    qx = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 0])
-                    qy = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 1])
-                    keep = (qx > x_lo) & (qx < DEPTH_BINS[-1]) & (np.abs(qy) < gripper.max_width / 2 + gripper.finger_width)
-                    if keep.any():
-                        loc = np.stack([qx[keep], qy[keep], qz[k_idx[keep], g_idx[keep]]], axis=-1)
-                        gk = todo[g_idx[keep]]
-                        body, _ = classify_local_points(loc[:, None, :], wva[gk], DEPTH_BINS[None, :], gripper)
-                        flat_idx = (gk[:, None] * D + np.arange(D)[None, :])[body]
-                        hit |= (np.bincount(flat_idx, minlength=len(va) * D) > 0).reshape(len(va), D)
+                hit |= _cloud_hits(cloud[near] - points[i], Rva, wva, todo, gripper)
         flat = out[i].reshape(-1, D)
         flat[va] = hit
         out[i] = flat.reshape(V, A, D)
     return out & candidates
+
+
+def _cloud_hits(diff: np.ndarray, Rva: np.ndarray, wva: np.ndarray, todo: np.ndarray,
+                gripper: GripperModel) -> np.ndarray:
+    """(G, D) bool: the grippers of rotations `todo` of `Rva` (G,3,3) with widths `wva` (G,D), at each depth bin,
+    hold one of the points `diff` (K,3) (relative to the grasp point) in their body."""
+    G, D = wva.shape
+    x_lo = -(gripper.depth_base + gripper.finger_width)
+    hit = np.zeros((G, D), dtype=bool)
+    Rt = Rva[todo]
+    # height slab first: one matmul, and it rejects most (rotation, point) pairs
+    qz = diff @ Rt[:, :, 2].T  # (K,G')
+    k_idx, g_idx = np.nonzero(np.abs(qz) < gripper.height / 2)
+    if k_idx.size:
+        d_sel = diff[k_idx]
+        qx = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 0])
+        qy = np.einsum("ni,ni->n", d_sel, Rt[g_idx, :, 1])
+        keep = (qx > x_lo) & (qx < DEPTH_BINS[-1]) & (np.abs(qy) < gripper.max_width / 2 + gripper.finger_width)
+        if keep.any():
+            loc = np.stack([qx[keep], qy[keep], qz[k_idx[keep], g_idx[keep]]], axis=-1)
+            gk = todo[g_idx[keep]]
+            body, _ = classify_local_points(loc[:, None, :], wva[gk], DEPTH_BINS[None, :], gripper)
+            flat_idx = (gk[:, None] * D + np.arange(D)[None, :])[body]
+            hit |= (np.bincount(flat_idx, minlength=G * D) > 0).reshape(G, D)
+    return hit
