@@ -166,14 +166,7 @@ def evaluate_checkpoint(
     """Predict on every frame of the split's scenes in the root and score them (graspnetAPI's AP)."""
     from modfl.grasp.reader import GraspNetFrames
 
-    if top_k < 1:
-        raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
-    if batch_size < 1:
-        raise UserError(f"--batch-size is {batch_size}; it must be ≥ 1")
-    if max_frames < 0:
-        raise UserError(f"--max-frames is {max_frames}; it must be ≥ 0 (0: every frame of the split)")
-    from modfl.core.checks import check_device
-    check_device(device)
+    _check_options(top_k, batch_size, max_frames, device)
     run_dir, weights = resolve_checkpoint(checkpoint)
     cfg = run_config(run_dir)
     data_root = data_root_of(run_dir, cfg, root)
@@ -187,9 +180,39 @@ def evaluate_checkpoint(
         raise UserError(f"{data_root}: holds no test scene of split {split!r} ({layout.eval_split_ranges_text()})")
     frames = GraspNetFrames(data_root, scene_ids=scene_ids, camera=camera, num_points=num_points,
                             augment=False, labels=False, seed=0)
-    loader = SceneLoader(data_root, camera)
     n = len(frames)
     indices = range(min(n, max_frames) if max_frames else n)
+    scenes = _score_frames(model, frames, indices, batch_size, SceneLoader(data_root, camera), camera, top_k, table,
+                           contacts, save_dump, on_frame)
+    info = {
+        "checkpoint": str(weights),
+        "run_dir": str(run_dir),
+        "round": meta.get("round"),
+        "model": spec.name,
+        "preset": cfg["model"].get("preset", spec.default_preset),
+        "root": str(data_root),
+        "num_points": num_points,
+    }
+    if save_dump is not None:
+        info["dump"] = str(save_dump)
+    return EvalReport(camera=camera, split=split, top_k=top_k, table=table, scenes=scenes, contacts=contacts, info=info)
+
+
+def _check_options(top_k: int, batch_size: int, max_frames: int, device: str) -> None:
+    if top_k < 1:
+        raise UserError(f"--top-k is {top_k}; it must be ≥ 1 (GraspNet uses 50, the paper also reports 10)")
+    if batch_size < 1:
+        raise UserError(f"--batch-size is {batch_size}; it must be ≥ 1")
+    if max_frames < 0:
+        raise UserError(f"--max-frames is {max_frames}; it must be ≥ 0 (0: every frame of the split)")
+    from modfl.core.checks import check_device
+    check_device(device)
+
+
+def _score_frames(model, frames, indices, batch_size: int, loader: SceneLoader, camera: str, top_k: int, table: str,
+                  contacts: str, save_dump: Path | None,
+                  on_frame: Callable[[int, int, FrameResult], None] | None) -> list[SceneResult]:
+    """Predict on the frames `indices` and score each; the results gathered per scene, in scene order."""
     per_scene: dict[int, dict] = {}
     for scene_id, ann_id, grasps in iter_predictions(model, frames, indices, batch_size):
         if save_dump is not None:
@@ -203,17 +226,5 @@ def evaluate_checkpoint(
             acc["counts"][k] = acc["counts"].get(k, 0) + v
         if on_frame is not None:
             on_frame(scene_id, ann_id, res)
-    scenes = [SceneResult(s, layout.eval_split_of(s), a["frames"], np.stack(a["precision"]), a["counts"])
-              for s, a in sorted(per_scene.items())]
-    info = {
-        "checkpoint": str(weights),
-        "run_dir": str(run_dir),
-        "round": meta.get("round"),
-        "model": spec.name,
-        "preset": cfg["model"].get("preset", spec.default_preset),
-        "root": str(data_root),
-        "num_points": num_points,
-    }
-    if save_dump is not None:
-        info["dump"] = str(save_dump)
-    return EvalReport(camera=camera, split=split, top_k=top_k, table=table, scenes=scenes, contacts=contacts, info=info)
+    return [SceneResult(s, layout.eval_split_of(s), a["frames"], np.stack(a["precision"]), a["counts"])
+            for s, a in sorted(per_scene.items())]
