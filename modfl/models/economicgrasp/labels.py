@@ -47,16 +47,12 @@ class SeedTargets:
     valid_points: torch.Tensor  # (B,) seeds within the label distance, for metrics
 
 
-def _scene_targets(seed_xyz: torch.Tensor, view_idx: torch.Tensor, sample: dict, b: int, num_view: int,
-                   num_angle: int, num_depth: int, label_distance: float):
-    device, dtype = seed_xyz.device, seed_xyz.dtype
-    m = seed_xyz.shape[0]
-    templates = grasp_views(num_view, device=device, dtype=dtype)
-    template_rot = viewpoint_to_matrix(-templates, torch.zeros(num_view, device=device, dtype=dtype))  # (V, 3, 3)
-
-    poses = sample["object_poses_list"][b]
+def _posed_objects(sample: dict, b: int, templates: torch.Tensor, template_rot: torch.Tensor):
+    """Per object of scene b: its label points in the camera frame, their object index, the object view of each
+    scene view and the scene views' rotations (lists, one entry per object)."""
+    device, dtype = templates.device, templates.dtype
     points, obj_of_point, view_match, scene_view_rot = [], [], [], []
-    for o, pose in enumerate(poses):
+    for o, pose in enumerate(sample["object_poses_list"][b]):
         pose = pose.to(device=device, dtype=dtype)
         rot, trans = pose[:, :3], pose[:, 3]
         pts = sample["grasp_points_list"][b][o].to(device=device, dtype=dtype)
@@ -65,6 +61,17 @@ def _scene_targets(seed_xyz: torch.Tensor, view_idx: torch.Tensor, sample: dict,
         match = knn(templates @ rot.T, templates).squeeze(1)  # scene view j -> object view o(j)
         view_match.append(match)
         scene_view_rot.append(rot @ template_rot[match])
+    return points, obj_of_point, view_match, scene_view_rot
+
+
+def _scene_targets(seed_xyz: torch.Tensor, view_idx: torch.Tensor, sample: dict, b: int, num_view: int,
+                   num_angle: int, num_depth: int, label_distance: float):
+    device, dtype = seed_xyz.device, seed_xyz.dtype
+    m = seed_xyz.shape[0]
+    templates = grasp_views(num_view, device=device, dtype=dtype)
+    template_rot = viewpoint_to_matrix(-templates, torch.zeros(num_view, device=device, dtype=dtype))  # (V, 3, 3)
+
+    points, obj_of_point, view_match, scene_view_rot = _posed_objects(sample, b, templates, template_rot)
     defaults = dict(
         angle=torch.full((m,), num_angle, dtype=torch.long, device=device),
         depth=torch.full((m,), num_depth, dtype=torch.long, device=device),

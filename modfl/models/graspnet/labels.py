@@ -60,47 +60,9 @@ def process_grasp_labels(seed_xyz: torch.Tensor, top_view: torch.Tensor, batch: 
     width_top = torch.zeros_like(mu_top)
     tol_top = torch.zeros_like(mu_top)
     u_max = torch.zeros((), device=device, dtype=dtype)
+    out = _Targets(points, rot, min_mu, mu_top, width_top, tol_top)
     for i in range(b):
-        poses = batch["object_poses_list"][i]
-        if len(poses) == 0:
-            continue  # no labelled object: every seed is background (objectness 0), its labels stay 0
-        cams, perms, owners, locals_ = [], [], [], []
-        for o, pose in enumerate(poses):
-            pose = _as(pose, device, dtype)
-            r, t = pose[:, :3], pose[:, 3]
-            pts = _as(batch["grasp_points_list"][i][o], device, dtype)
-            cams.append(pts @ r.T + t)
-            # camera view v is the object view whose rotated direction is nearest to template v
-            perms.append(knn(tv @ r.T, tv, 1)[:, 0])
-            owners.append(torch.full((pts.shape[0],), o, dtype=torch.long, device=device))
-            locals_.append(torch.arange(pts.shape[0], device=device))
-        merged = torch.cat(cams)
-        if merged.shape[0] == 0:
-            continue
-        owner, local = torch.cat(owners), torch.cat(locals_)
-        nearest = knn(merged, seed_xyz[i].detach(), 1)[:, 0]                             # (Ns,)
-        points[i] = merged[nearest]
-        for o, pose in enumerate(poses):
-            sel = (owner[nearest] == o).nonzero(as_tuple=True)[0]
-            if sel.numel() == 0:
-                continue
-            p = local[nearest[sel]]
-            uniq, inv = torch.unique(p, return_inverse=True)
-            mu = _as(batch["grasp_labels_list"][i][o], device, dtype)[uniq]              # (u, V, A, D)
-            off = _as(batch["grasp_offsets_list"][i][o], device, dtype)[uniq]
-            tol = _as(batch["grasp_tolerance_list"][i][o], device, dtype)[uniq]
-            w = off[..., 2]
-            u_max = torch.maximum(u_max, mu.max())
-            valid = (mu > 0) & (w <= GRASP_MAX_WIDTH)
-            point_min = torch.where(valid, mu, torch.full_like(mu, float("inf"))).amin(dim=(2, 3))  # (u, V)
-            perm = perms[o]
-            min_mu[i, sel] = point_min[inv][:, perm]
-            obj_view = perm[top_view[i, sel]]
-            mu_top[i, sel] = torch.where(valid[inv, obj_view], mu[inv, obj_view], torch.zeros_like(mu[inv, obj_view]))
-            width_top[i, sel] = w[inv, obj_view]
-            tol_top[i, sel] = tol[inv, obj_view]
-            r_pose = _as(pose, device, dtype)[:, :3]
-            rot[i, sel] = r_pose @ base_rot[obj_view]
+        u_max = _scene_targets(out, i, seed_xyz[i], top_view[i], batch, tv, base_rot, u_max)
     has = torch.isfinite(min_mu)
     safe_min = torch.where(has, min_mu, torch.ones_like(min_mu))
     if float(u_max) > 0:
@@ -112,3 +74,61 @@ def process_grasp_labels(seed_xyz: torch.Tensor, top_view: torch.Tensor, batch: 
         view_label = torch.zeros_like(min_mu)
         score = torch.zeros_like(mu_top)
     return GraspTargets(points, view_label, rot, score, width_top, tol_top)
+
+
+@dataclass
+class _Targets:
+    """The per-seed label tensors `process_grasp_labels` fills in scene by scene."""
+    points: torch.Tensor        # (B, Ns, 3)
+    rot: torch.Tensor           # (B, Ns, 3, 3)
+    min_mu: torch.Tensor        # (B, Ns, V)
+    mu_top: torch.Tensor        # (B, Ns, A, D)
+    width_top: torch.Tensor
+    tol_top: torch.Tensor
+
+
+def _scene_targets(out: _Targets, i: int, seeds: torch.Tensor, top_view: torch.Tensor, batch: Mapping[str, Any],
+                   tv: torch.Tensor, base_rot: torch.Tensor, u_max: torch.Tensor) -> torch.Tensor:
+    """Fill scene i's rows of `out` from its objects' labels; returns the running maximum mu (u_max)."""
+    device, dtype = seeds.device, seeds.dtype
+    poses = batch["object_poses_list"][i]
+    if len(poses) == 0:
+        return u_max  # no labelled object: every seed is background (objectness 0), its labels stay 0
+    cams, perms, owners, locals_ = [], [], [], []
+    for o, pose in enumerate(poses):
+        pose = _as(pose, device, dtype)
+        r, t = pose[:, :3], pose[:, 3]
+        pts = _as(batch["grasp_points_list"][i][o], device, dtype)
+        cams.append(pts @ r.T + t)
+        # camera view v is the object view whose rotated direction is nearest to template v
+        perms.append(knn(tv @ r.T, tv, 1)[:, 0])
+        owners.append(torch.full((pts.shape[0],), o, dtype=torch.long, device=device))
+        locals_.append(torch.arange(pts.shape[0], device=device))
+    merged = torch.cat(cams)
+    if merged.shape[0] == 0:
+        return u_max
+    owner, local = torch.cat(owners), torch.cat(locals_)
+    nearest = knn(merged, seeds.detach(), 1)[:, 0]                                       # (Ns,)
+    out.points[i] = merged[nearest]
+    for o, pose in enumerate(poses):
+        sel = (owner[nearest] == o).nonzero(as_tuple=True)[0]
+        if sel.numel() == 0:
+            continue
+        p = local[nearest[sel]]
+        uniq, inv = torch.unique(p, return_inverse=True)
+        mu = _as(batch["grasp_labels_list"][i][o], device, dtype)[uniq]              # (u, V, A, D)
+        off = _as(batch["grasp_offsets_list"][i][o], device, dtype)[uniq]
+        tol = _as(batch["grasp_tolerance_list"][i][o], device, dtype)[uniq]
+        w = off[..., 2]
+        u_max = torch.maximum(u_max, mu.max())
+        valid = (mu > 0) & (w <= GRASP_MAX_WIDTH)
+        point_min = torch.where(valid, mu, torch.full_like(mu, float("inf"))).amin(dim=(2, 3))  # (u, V)
+        perm = perms[o]
+        out.min_mu[i, sel] = point_min[inv][:, perm]
+        obj_view = perm[top_view[sel]]
+        out.mu_top[i, sel] = torch.where(valid[inv, obj_view], mu[inv, obj_view], torch.zeros_like(mu[inv, obj_view]))
+        out.width_top[i, sel] = w[inv, obj_view]
+        out.tol_top[i, sel] = tol[inv, obj_view]
+        r_pose = _as(pose, device, dtype)[:, :3]
+        out.rot[i, sel] = r_pose @ base_rot[obj_view]
+    return u_max
