@@ -170,22 +170,17 @@ class Federation:
         for cid in sorted(held):
             yield held[cid]
 
-    def _run_phase(self, r: int, pi: int, plan: PhasePlan) -> PhaseResult:
-        phase, clients, up_keys, bc_keys = plan.phase, plan.clients, plan.upload, plan.broadcast
-        down = {k: self.global_state[k] for k in plan.download}
-        bytes_down = 0
-        if down:
-            for c in clients:
-                bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
-        work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
-                         phase.local_epochs, phase.upload_values)
-        acc = None
-        if up_keys:
-            groups: dict[str, list[str]] = {}
-            for k in up_keys:
-                groups.setdefault(self.key_module[k], []).append(k)
-            acc = UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
-                                    similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
+    def _accumulator(self, phase: Phase, up_keys: Sequence[str]) -> UpdateAccumulator:
+        groups: dict[str, list[str]] = {}
+        for k in up_keys:
+            groups.setdefault(self.key_module[k], []).append(k)
+        return UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
+                                 similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
+
+    def _receive(self, r: int, pi: int, phase: Phase, work: PhaseWork, clients: Sequence[int], up_keys: Sequence[str],
+                 acc: UpdateAccumulator | None) -> tuple[int, dict[int, dict[str, float]], list[int]]:
+        """Run the phase on the transport and take its replies in client-id order: check each client's sample count,
+        stream its update into `acc` and count its bytes. Returns (bytes up, metrics per client, who answered)."""
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []
@@ -210,6 +205,19 @@ class Federation:
             client_metrics[reply.client_id] = dict(reply.metrics, seconds=reply.seconds, samples=reply.num_samples)
             if self.hooks.client_done:
                 self.hooks.client_done(reply.client_id)
+        return bytes_up, client_metrics, seen
+
+    def _run_phase(self, r: int, pi: int, plan: PhasePlan) -> PhaseResult:
+        phase, clients, up_keys, bc_keys = plan.phase, plan.clients, plan.upload, plan.broadcast
+        down = {k: self.global_state[k] for k in plan.download}
+        bytes_down = 0
+        if down:
+            for c in clients:
+                bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
+        work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
+                         phase.local_epochs, phase.upload_values)
+        acc = self._accumulator(phase, up_keys) if up_keys else None
+        bytes_up, client_metrics, seen = self._receive(r, pi, phase, work, clients, up_keys, acc)
         if sorted(seen) != list(clients):
             missing = sorted(set(clients) - set(seen))
             if not missing or set(missing) - set(self.transport.absent()):
