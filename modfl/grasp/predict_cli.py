@@ -83,9 +83,6 @@ def command(
     quiet: bool = typer.Option(False, "--quiet", help="no table"),
 ) -> None:
     """Ranked 6-DoF grasps (camera frame) of a trained model for a depth image or a point cloud."""
-    from rich.console import Console
-    from rich.markup import escape
-
     from modfl.grasp.inference import GraspPredictor, PredictOptions
 
     if out is not None and out.suffix != ".npy":
@@ -99,6 +96,11 @@ def command(
     predictor = GraspPredictor.from_checkpoint(checkpoint, device, options)
     pred = predictor.predict(obs, sampling_seed)
 
+    _write_outputs(out, png, obs, pred, predictor)
+    _show(pred, predictor, options, sampling_seed, rows, quiet, json_flag, out, png)
+
+
+def _write_outputs(out: Optional[Path], png: Optional[Path], obs, pred, predictor) -> None:
     if out is not None:
         from modfl.grasp.fileio import save_npy
 
@@ -108,6 +110,14 @@ def command(
 
         render_grasps(png, obs.points, pred.grasps, obs.intrinsics,
                       title=f"{predictor.info.get('model')} {predictor.info.get('preset')}: {len(pred)} grasps")
+
+
+def _show(pred, predictor, options, sampling_seed, rows: int, quiet: bool, json_flag: bool, out: Optional[Path],
+          png: Optional[Path]) -> None:
+    """The table and counts (on stderr with --json), and the JSON report on stdout."""
+    from rich.console import Console
+    from rich.markup import escape
+
     c, t = pred.counts, pred.timings
     console = Console(quiet=quiet, stderr=json_flag)
     console.print(grasp_table(pred, rows, f"best grasps ({len(pred)} returned, camera frame)"))

@@ -120,6 +120,34 @@ def read_meta(path: Path) -> dict[str, np.ndarray]:
     return {"poses": poses, "cls_indexes": cls, "K": K, "factor_depth": float(np.asarray(meta["factor_depth"]).reshape(-1)[0])}
 
 
+def _wanted_scenes(root: Path, split: str | None, scene_ids: Iterable[int] | None) -> list[int]:
+    """The scene ids asked for (all must be present), else the present scenes of `split`."""
+    present = set(list_scenes(root))
+    if scene_ids is not None:
+        wanted = [int(s) for s in scene_ids]
+        missing = [s for s in wanted if s not in present]
+        if missing:
+            raise DataError(f"{root}: scenes {missing} are not in scenes/ (root has {len(present)} scenes)")
+    else:
+        rng_ids = layout.split_range(split or "train")
+        wanted = [s for s in rng_ids if s in present]
+        if not wanted:
+            raise DataError(f"{root}: no scene of split {split!r} (ids {rng_ids.start}..{rng_ids.stop - 1}) is present")
+    return wanted
+
+
+def _scene_frames(root: Path, scene_ids: list[int], camera: str) -> list[tuple[int, int]]:
+    """(scene, frame) of every frame of the scenes for `camera`; a scene without any is an error."""
+    frames: list[tuple[int, int]] = []
+    for s in scene_ids:
+        ids = list_frames(root, s, camera)
+        if not ids:
+            raise DataError(f"{layout.camera_dir(root, s, camera) / 'depth'}: no frames for camera {camera!r}; "
+                            f"this root may hold another camera only")
+        frames.extend((s, a) for a in ids)
+    return frames
+
+
 class GraspNetFrames:
     """Map-style dataset of GraspNet-1B frames; see the module docstring for the sample layout."""
 
@@ -152,18 +180,7 @@ class GraspNetFrames:
             raise DataError(f"num_points must be positive, got {num_points}")
         if not (self.root / "scenes").is_dir():
             raise DataError(f"{self.root}: not a GraspNet-1B root (no scenes/ folder); pass the dataset root or run `modfl data synth`")
-        present = set(list_scenes(self.root))
-        if scene_ids is not None:
-            wanted = [int(s) for s in scene_ids]
-            missing = [s for s in wanted if s not in present]
-            if missing:
-                raise DataError(f"{self.root}: scenes {missing} are not in scenes/ (root has {len(present)} scenes)")
-        else:
-            rng_ids = layout.split_range(split or "train")
-            wanted = [s for s in rng_ids if s in present]
-            if not wanted:
-                raise DataError(f"{self.root}: no scene of split {split!r} (ids {rng_ids.start}..{rng_ids.stop - 1}) is present")
-        self.scene_ids = wanted
+        self.scene_ids = _wanted_scenes(self.root, split, scene_ids)
         self.num_points = int(num_points)
         self.augment = augment
         self.labels = labels
@@ -178,13 +195,7 @@ class GraspNetFrames:
         self._cache: OrderedDict[int, dict] = OrderedDict()
         self._cache_size = max(1, int(cache_scenes))
 
-        self.frames: list[tuple[int, int]] = []
-        for s in self.scene_ids:
-            ids = list_frames(self.root, s, self.camera)
-            if not ids:
-                raise DataError(f"{layout.camera_dir(self.root, s, self.camera) / 'depth'}: no frames for camera {self.camera!r}; "
-                                f"this root may hold another camera only")
-            self.frames.extend((s, a) for a in ids)
+        self.frames: list[tuple[int, int]] = _scene_frames(self.root, self.scene_ids, self.camera)
 
     # ------------------------------------------------------------ dataset protocol
 
