@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from modfl.errors import ConfigError
+from modfl.models.presets import preset_config
 
 from .collate import collate
 from .model import EconomicGrasp
@@ -13,14 +13,7 @@ DESCRIPTION = "EconomicGrasp (ECCV 2024) grasp detector in pure torch; modules b
 
 def build_model(preset: str = "tiny", **knobs) -> EconomicGrasp:
     """An EconomicGrasp network from a named preset, with any knob overridden (e.g. `num_seeds=512`)."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown EconomicGrasp preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    config = dict(PRESETS[preset])
-    unknown = sorted(set(knobs) - set(config))
-    if unknown:
-        raise ConfigError(f"unknown EconomicGrasp knob(s) {', '.join(unknown)}; known: {', '.join(sorted(config))}")
-    config.update(knobs)
-    return EconomicGrasp(**config)
+    return EconomicGrasp(**preset_config("EconomicGrasp", PRESETS, preset, knobs))
 
 
 __all__ = ["DESCRIPTION", "PRESETS", "EconomicGrasp", "build_model", "collate"]

@@ -16,6 +16,7 @@ from torch import nn
 from modfl.core.partition import ModulePartition
 from modfl.errors import UserError
 from modfl.models.checkpoints import load_official_state_dict
+from modfl.models.evalmode import eval_mode
 from modfl.models.geometry import grasp_views, viewpoint_to_matrix
 from modfl.models.ops import SparseLevel, SparseTensor, furthest_point_sample, sparse_quantize, voxel_coordinates
 
@@ -83,12 +84,8 @@ class EconomicGrasp(nn.Module):
     @torch.no_grad()
     def predict(self, batch: Mapping[str, Any]) -> list[np.ndarray]:
         """(M, 17) GraspNet grasp rows per scene, camera frame; runs in eval mode and restores the previous mode."""
-        was_training = self.training
-        self.eval()
-        try:
+        with eval_mode(self):
             out = self.forward(batch, with_labels=False)
-        finally:
-            self.train(was_training)
         return decode_grasps(out, self.num_angle, self.score_decode)
 
     # -- network ----------------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from modfl.errors import ConfigError
+from modfl.models.presets import preset_config
 
 from .collate import collate
 from .model import GraspNet
@@ -14,14 +14,7 @@ DESCRIPTION = ("GraspNet-baseline (CVPR 2020) grasp detector in pure torch; modu
 
 def build_model(preset: str = "tiny", **knobs) -> GraspNet:
     """A graspnet-baseline network from a named preset, with any knob overridden (e.g. `num_points=8000`)."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown graspnet preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    config = dict(PRESETS[preset])
-    unknown = sorted(set(knobs) - set(config))
-    if unknown:
-        raise ConfigError(f"unknown graspnet knob(s) {', '.join(unknown)}; known: {', '.join(sorted(config))}")
-    config.update(knobs)
-    return GraspNet(**config)
+    return GraspNet(**preset_config("graspnet", PRESETS, preset, knobs))
 
 
 __all__ = ["DESCRIPTION", "PRESETS", "GraspNet", "build_model", "collate"]
