@@ -12,10 +12,8 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "modfl"
 MAX_LINES = 60
 
-# "path:function" -> why it may stay over MAX_LINES
-ALLOWED = {
-    "modfl/experiments/cli.py:experiment": "being rewritten (issue 23)",
-}
+# "path:function" -> why it may stay over MAX_LINES (none today: keep it that way)
+ALLOWED: dict[str, str] = {}
 
 
 def _walk(node: ast.AST, prefix: str):
