@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from modfl.core.checks import describe_path
 from modfl.errors import UserError
 from modfl.grasp.pointcloud import frame_cloud
 
@@ -137,7 +138,8 @@ def _suffix(path: Path, allowed: tuple[str, ...], what: str, hint: str = "") -> 
     if suffix not in allowed:
         raise UserError(f"{path}: unknown {what} file type {suffix or '(none)'!r}; use {', '.join(allowed)}{hint}")
     if not path.is_file():
-        raise UserError(f"{path}: no such file")
+        kind = describe_path(path)
+        raise UserError(f"{path}: {'no such file' if kind == 'does not exist' else kind + ', not a ' + what + ' file'}")
     return suffix
 
 
@@ -215,7 +217,8 @@ def parse_intrinsics(text: str) -> np.ndarray:
     if text.lower().endswith(".npy"):
         path = Path(text)
         if not path.is_file():
-            raise UserError(f"{path}: no such intrinsics file")
+            kind = describe_path(path)
+            raise UserError(f"{path}: {'no such intrinsics file' if kind == 'does not exist' else kind + ', not an intrinsics file'}")
         return as_intrinsics(_load_npy(path), str(path))
     parts = [p for p in text.replace(" ", ",").split(",") if p]
     try:

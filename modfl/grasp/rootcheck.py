@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from modfl.core.checks import not_a_folder
 from modfl.errors import DataError
 from modfl.grasp import layout
 from modfl.grasp.reader import ECONOMIC_FIELDS, list_frames, list_scenes, read_meta
@@ -66,7 +67,7 @@ def check_root(root: str | Path, deep: bool = False, cameras: tuple[str, ...] | 
     rep = RootReport(root)
     P = rep.problems.append
     if not root.is_dir():
-        P(f"{root}: folder does not exist")
+        P(f"{root}: {not_a_folder(root)}")
         return rep
     if not (root / "scenes").is_dir():
         P(f"{root / 'scenes'}: missing; a GraspNet-1B root holds scenes/, models/, grasp_label/, collision_label/")

@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from modfl.core.checks import describe_path
 from modfl.errors import UserError
 from modfl.grasp.eval.dump import EvalReport, SceneResult
 from modfl.grasp.eval.frame import FrameResult, evaluate_frame
@@ -41,7 +42,10 @@ def resolve_checkpoint(path: Path) -> tuple[Path, Path]:
                             "pass a modfl run directory whose training finished at least one round")
         return run_dir, rounds[-1]
     if not path.is_file():
-        raise UserError(f"{path}: no such run directory or checkpoint file")
+        kind = describe_path(path)
+        if kind == "does not exist":
+            raise UserError(f"{path}: no such run directory or checkpoint file")
+        raise UserError(f"{path}: {kind}; pass a run directory or a checkpoint .safetensors file inside one")
     if path.suffix != ".safetensors" or path.name.endswith(".clients.safetensors"):
         raise UserError(f"{path}: not a model checkpoint; pass a run directory, its final.safetensors or "
                         "checkpoints/round_NNNN.safetensors")

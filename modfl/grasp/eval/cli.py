@@ -7,7 +7,6 @@ function for direct use (``typer.testing.CliRunner().invoke(app, [...])``).
 from __future__ import annotations
 
 import json
-import os
 import sys
 from enum import Enum
 from pathlib import Path
@@ -63,19 +62,13 @@ def report_caption(report: dict) -> str:
     )
 
 
-def check_writable(path: Path) -> Path:
-    """Refuse an output path that cannot be written, before minutes of evaluation are spent (one-line UserError)."""
-    path = Path(path)
-    if path.is_dir():
-        raise UserError(f"--json-out {path}: is a directory; pass a file name such as {path / 'report.json'}")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent  # the folders in between are created on writing
-    if not parent.is_dir():
-        raise UserError(f"--json-out {path}: {parent} is a file, so it is not a directory; choose a path in a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise UserError(f"--json-out {path}: {parent} is not writable; choose another place for the report")
-    return path
+def check_writable(path: Path, flag: str = "--json-out") -> Path:
+    """Refuse an output path that cannot be written, before minutes of evaluation are spent (one-line UserError):
+    a directory, a path under a file or a symlink loop, a folder that refuses new files (read-only, /proc)."""
+    from modfl.core.checks import check_output_file
+
+    check_output_file(path, flag)
+    return Path(path)
 
 
 def _emit(report: dict, as_json: bool, json_out: Optional[Path], quiet: bool) -> dict:
@@ -172,6 +165,10 @@ def command(
         run_dump_eval(dump, root, split.value, cam or layout.DEFAULT_CAMERA, top_k, table.value, json_out, quiet,
                       contacts.value, as_json)
         return
+    if save_dump is not None:
+        from modfl.core.checks import check_writable_dir
+
+        check_writable_dir(save_dump, "--save-dump")
     run_checkpoint_eval(checkpoint, split.value, root, top_k, save_dump, cam, table.value, contacts.value,
                         batch_size, device, max_frames, json_out, quiet, as_json)
 

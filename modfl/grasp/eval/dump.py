@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from modfl.core.checks import not_a_folder
 from modfl.errors import DataError
 from modfl.grasp.eval.frame import FrameResult, evaluate_frame
 from modfl.grasp import layout
@@ -135,7 +136,11 @@ def evaluate_dump(
     """Score a graspnetAPI-style dump for the scenes of ``split`` present under ``root``."""
     dump_dir, root = Path(dump_dir), Path(root)
     if not dump_dir.is_dir():
-        raise DataError(f"{dump_dir}: dump folder not found; expected dump/scene_%04d/{camera}/%04d.npy files")
+        why = not_a_folder(dump_dir)
+        raise DataError(f"{dump_dir}: {'dump folder not found' if why == 'does not exist' else why}; expected "
+                        f"dump/scene_%04d/{camera}/%04d.npy files")
+    if not root.is_dir():
+        raise DataError(f"{root}: {not_a_folder(root)}; pass a GraspNet-format root (--root)")
     if not (root / "scenes").is_dir():
         raise DataError(f"{root}: no scenes/ folder; pass a GraspNet-format root (--root)")
     scene_ids = scenes_in_root(root, split)
