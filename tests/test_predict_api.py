@@ -140,11 +140,11 @@ def test_post_processing_options(root, model):
     (dict(depth=np.ones((90, 160, 3), np.uint16), intrinsics=(100, 100, 80, 45)), "single-channel"),
     (dict(depth=np.ones((45, 80), np.uint16), intrinsics=(100, 100, 159.5, 89.5)), "principal point"),
     (dict(depth=np.ones((90, 160), np.uint16), intrinsics=(100, 100, 80, 45), mask=np.ones((90, 80))), "must match"),
-    (dict(depth=np.zeros((90, 160), np.uint16), intrinsics=(100, 100, 80, 45)), "no pixel has depth"),
     (dict(depth=np.ones((90, 160), np.uint16)), "needs intrinsics"),
     (dict(cloud=np.ones((10, 3)), top_n=3), "unknown predict option"),
 ])
 def test_bad_input_is_one_line(predictor, kwargs, match):
+    # (a frame without valid depth is an empty result, not an error: tests/test_predict_inputs.py)
     with pytest.raises(UserError, match=match) as exc:
         predict(predictor, **kwargs)
     assert "\n" not in str(exc.value)

@@ -10,6 +10,7 @@ _LAZY = {
     "PredictOptions": "modfl.grasp.inference",
     "Prediction": "modfl.grasp.inference",
     "Observation": "modfl.grasp.observation",
+    "ImplausibleInputError": "modfl.grasp.observation",
 }
 
 

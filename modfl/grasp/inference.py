@@ -65,12 +65,22 @@ class Prediction:
     ``counts``: observed points, sampled points, grasps from the network, after collision filtering, after NMS,
     returned. ``timings`` (seconds, this frame's share): ``pre_s`` (building the observation, sampling, transfer),
     ``net_s`` (the forward pass and decoding, divided over the batch), ``post_s`` (collision, NMS, top-k).
+    ``reason`` says why a frame has no grasps before the network (an empty observation: no valid depth); it is
+    empty otherwise (zero grasps can also mean every grasp collided: see ``counts``).
     """
 
     grasps: np.ndarray
     counts: dict[str, int] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     source: str = ""
+    reason: str = ""
+
+    @classmethod
+    def for_empty(cls, obs: Observation) -> "Prediction":
+        """Zero grasps for an empty observation, with its reason; the network is not run."""
+        counts = dict.fromkeys(("observed", "sampled", "raw", "after_collision", "after_nms", "returned"), 0)
+        timings = {"pre_s": obs.prep_s, "net_s": 0.0, "post_s": 0.0}
+        return cls(np.zeros((0, 17), np.float32), counts, timings, obs.source, obs.reason or "the observation is empty")
 
     def __len__(self) -> int:
         return len(self.grasps)
@@ -100,6 +110,7 @@ class Prediction:
             "frame": "camera optical frame (x right, y down, z forward), metres",
             "row_layout": "score, width, height, depth, R (9, row-major; columns approach, closing, height), t (3), object_id",
             "source": self.source,
+            "reason": self.reason,
             "counts": dict(self.counts),
             "timings_s": {k: float(v) for k, v in self.timings.items()},
             "grasps": [
@@ -165,22 +176,40 @@ class GraspPredictor:
 
     def sample(self, obs: Observation, seed: Any = 0) -> np.ndarray:
         """The (num_points, 3) float32 points the network sees for this observation and seed."""
+        if obs.empty:
+            raise UserError(f"{obs.source}: {obs.reason or 'the observation is empty'}; there is nothing to sample")
         idx = sample_indices(len(obs.points), self.num_points, _as_generator(seed))
         return obs.points[idx].astype(np.float32, copy=False)
 
     def predict(self, observations: Observation | Sequence[Observation], seed: Any = 0) -> Prediction | list[Prediction]:
-        """Ranked grasps per observation (a list in, a list out), all frames in one forward pass."""
+        """Ranked grasps per observation (a list in, a list out), all frames in one forward pass. An empty observation
+        (a depth frame without valid depth) gets an empty :class:`Prediction` with its ``reason``; the others are
+        predicted as if it were not there."""
         single = isinstance(observations, Observation)
         obs = [observations] if single else list(observations)
-        if not obs:
-            return []
         for o in obs:
             if not isinstance(o, Observation):
                 raise UserError(f"predict() takes Observation objects, got {type(o).__name__}; build them with "
                                 "Observation.from_cloud / Observation.from_depth")
-        device = self.device
+        full = [o for o in obs if not o.empty]
+        raw, pre_share, net_share = self._forward(full, seed) if full else ([], 0.0, 0.0)
+        raw_in_order = iter(raw)  # the non-empty observations' raw grasps, in their order
+        out = []
+        for o in obs:
+            if o.empty:
+                out.append(Prediction.for_empty(o))
+                continue
+            t3 = time.perf_counter()
+            grasps, counts = self.postprocess(o, _as_grasp_array(next(raw_in_order), o.source))
+            counts = {"observed": int(len(o.points)), "sampled": self.num_points, **counts}
+            timings = {"pre_s": o.prep_s + pre_share, "net_s": net_share, "post_s": time.perf_counter() - t3}
+            out.append(Prediction(grasps, counts, timings, o.source))
+        return out[0] if single else out
+
+    def _forward(self, obs: list[Observation], seed: Any) -> tuple[list, float, float]:
+        """The network's raw grasps per (non-empty) observation, and each frame's share of the pre and net time."""
         t0 = time.perf_counter()
-        clouds = torch.from_numpy(np.stack([self.sample(o, seed) for o in obs])).to(device)
+        clouds = torch.from_numpy(np.stack([self.sample(o, seed) for o in obs])).to(self.device)
         self._sync()
         t1 = time.perf_counter()
         with torch.no_grad():
@@ -189,15 +218,7 @@ class GraspPredictor:
         t2 = time.perf_counter()
         if len(raw) != len(obs):
             raise UserError(f"model.predict returned {len(raw)} grasp arrays for a batch of {len(obs)} clouds")
-        pre_share, net_share = (t1 - t0) / len(obs), (t2 - t1) / len(obs)
-        out = []
-        for o, g in zip(obs, raw):
-            t3 = time.perf_counter()
-            grasps, counts = self.postprocess(o, _as_grasp_array(g, o.source))
-            counts = {"observed": int(len(o.points)), "sampled": self.num_points, **counts}
-            timings = {"pre_s": o.prep_s + pre_share, "net_s": net_share, "post_s": time.perf_counter() - t3}
-            out.append(Prediction(grasps, counts, timings, o.source))
-        return out[0] if single else out
+        return list(raw), (t1 - t0) / len(obs), (t2 - t1) / len(obs)
 
     __call__ = predict
 

@@ -9,6 +9,12 @@ points from it; the collision filter uses all of it.
 File readers for the CLI and for scripts: :func:`read_cloud` (.ply / .pcd via open3d, .npy), :func:`read_depth`
 (16-bit PNG via pillow, .npy), :func:`read_mask` (PNG / .npy, nonzero = keep) and :func:`parse_intrinsics`
 (a 3×3 .npy or ``fx,fy,cx,cy``).
+
+Well-formed input that would silently put the cloud in the wrong place is refused with its likely cause
+(:class:`ImplausibleInputError`): depth whose median valid value, after scaling, lies outside
+``DEPTH_MEDIAN_RANGE_M`` (metres read with scale 1000, millimetres with scale 1), integer depth with scale 1,
+intrinsics whose last row is not ``0 0 1`` (a transposed K) or whose principal point lies outside the image.
+A depth frame without valid depth is an empty observation (zero grasps and a reason), not an error.
 """
 
 from __future__ import annotations
@@ -28,14 +34,34 @@ DEPTH_SUFFIXES = (".png", ".npy")
 MASK_SUFFIXES = (".png", ".npy")
 
 
+# The median of a frame's valid depth, after scaling, must lie here for the frame to be believed: a tabletop or
+# bin-picking camera sees its scene from a few centimetres to a few metres. Outside it the units are almost surely
+# wrong (metres read as millimetres put the cloud 0.7 mm away, millimetres read as metres 700 m away).
+DEPTH_MEDIAN_RANGE_M = (0.05, 10.0)
+_RANGE_SAMPLE = 20000  # valid pixels the median is taken over (an even stride of them), bounding its cost
+
+
+class ImplausibleInputError(UserError):
+    """Well-formed input that cannot be what the caller meant (depth units, scale or intrinsics that put the cloud
+    in the wrong place); the message names the likely cause. The CLI prints the same text and exits 2."""
+
+
 @dataclass
 class Observation:
-    """One frame's observed cloud. ``prep_s`` is the time spent building it (counted as pre-processing)."""
+    """One frame's observed cloud. ``prep_s`` is the time spent building it (counted as pre-processing).
+
+    A depth frame with no valid pixel (inside the mask) is an *empty* observation: ``points`` is (0, 3) and
+    ``reason`` says why; predicting on it gives zero grasps with that reason instead of an error."""
 
     points: np.ndarray
     source: str = "cloud"
     intrinsics: np.ndarray | None = None  # the 3×3 K when the frame came from a depth image (used for pictures)
     prep_s: float = field(default=0.0, repr=False)
+    reason: str = ""
+
+    @property
+    def empty(self) -> bool:
+        return len(self.points) == 0
 
     @classmethod
     def from_cloud(cls, points, source: str = "cloud") -> "Observation":
@@ -45,17 +71,19 @@ class Observation:
         return cls(pts, source, None, time.perf_counter() - t0)
 
     @classmethod
-    def from_depth(cls, depth, intrinsics, mask=None, depth_scale: float = 1000.0, source: str = "depth") -> "Observation":
+    def from_depth(cls, depth, intrinsics, mask=None, depth_scale: float = 1000.0, source: str = "depth",
+                   depth_range_m: tuple[float, float] | None = DEPTH_MEDIAN_RANGE_M) -> "Observation":
         """A depth image (H, W): uint16 in units of 1/depth_scale m (GraspNet and RealSense: mm, scale 1000) or float
         (ROS 32FC1: metres, scale 1). Pixels ≤ 0 or non-finite have no depth. ``mask`` (H, W), nonzero = inside the
-        workspace, restricts the cloud as the reader's workspace mask does."""
+        workspace, restricts the cloud as the reader's workspace mask does. Implausible units or intrinsics raise
+        :class:`ImplausibleInputError`: the median valid depth after scaling must lie in ``depth_range_m``
+        (``None`` skips that check), integer depth needs a scale > 1, K's last row must be ``0 0 1``. A frame
+        without valid depth is an empty observation (zero grasps), not an error."""
         t0 = time.perf_counter()
         d = check_depth(depth, source)
         K = as_intrinsics(intrinsics, source)
         check_principal_point(K, d.shape, source)
-        scale = float(depth_scale)
-        if not np.isfinite(scale) or scale <= 0:
-            raise UserError(f"{source}: depth scale is {depth_scale}; it must be > 0 (raw units per metre: 1000 for mm)")
+        scale = check_depth_scale(d, depth_scale, source)
         cloud, keep = frame_cloud(d, None, K, scale, None)
         if d.dtype.kind == "f":
             keep &= np.isfinite(d)
@@ -66,8 +94,11 @@ class Observation:
                                 "they must match pixel for pixel")
             keep &= m != 0
         if not keep.any():
-            raise UserError(f"{source}: no pixel has depth > 0{' inside the workspace mask' if mask is not None else ''}; "
-                            "check the depth image, its scale and the mask")
+            where = " inside the workspace mask" if mask is not None and (d > 0).any() else ""
+            reason = f"no pixel has depth > 0{where}"
+            return cls(np.zeros((0, 3), np.float32), source, K, time.perf_counter() - t0, reason)
+        if depth_range_m is not None:
+            check_depth_range(d[keep], scale, d.dtype, depth_range_m, source)
         return cls(cloud[keep].astype(np.float32, copy=False), source, K, time.perf_counter() - t0)
 
 
@@ -103,20 +134,84 @@ def check_depth(depth, source: str = "depth") -> np.ndarray:
     return d
 
 
+def check_depth_scale(d: np.ndarray, depth_scale, source: str) -> float:
+    """A positive finite scale; integer depth with scale ≤ 1 (whole metres) is refused as the likely mm mix-up."""
+    try:
+        scale = float(depth_scale)
+    except (TypeError, ValueError):
+        raise UserError(f"{source}: depth scale {depth_scale!r} is not a number (raw units per metre: 1000 for mm)") from None
+    if not np.isfinite(scale) or scale <= 0:
+        raise UserError(f"{source}: depth scale is {depth_scale}; it must be > 0 (raw units per metre: 1000 for mm)")
+    if d.dtype.kind in "iu" and scale <= 1:
+        raise ImplausibleInputError(
+            f"{source}: integer ({d.dtype}) depth with --depth-scale {scale:g} would be whole metres; 16-bit depth "
+            "is millimetres: use --depth-scale 1000 (depth_scale=1000), or float metres with scale 1")
+    return scale
+
+
+def check_depth_range(valid: np.ndarray, scale: float, dtype: np.dtype, bounds: tuple[float, float],
+                      source: str) -> None:
+    """The median of the valid raw depth values, divided by ``scale``, must lie within ``bounds`` (metres)."""
+    lo, hi = bounds
+    step = max(1, len(valid) // _RANGE_SAMPLE)
+    raw = float(np.median(valid[::step]))
+    median = raw / scale
+    if lo <= median <= hi:
+        return
+    if median < lo and dtype.kind == "f" and scale >= 100 and lo <= raw <= hi:
+        cause, fix = f"depth looks like metres but --depth-scale is {scale:g}", "use 1 for metres (ROS 32FC1)"
+    elif median > hi and scale < 100 and lo <= raw / 1000 <= hi:
+        cause, fix = f"depth looks like millimetres with --depth-scale {scale:g}", "use 1000 for millimetres"
+    else:
+        cause = f"depth implausible for a tabletop camera with --depth-scale {scale:g}"
+        fix = "check the depth's units and the scale (raw units per metre: 1000 for mm, 1 for m)"
+    raise ImplausibleInputError(f"{source}: {cause}: the median valid depth is {median:.3g} m, outside "
+                                f"{lo:g}–{hi:g} m; {fix}")
+
+
+_K_NAMES = {(0, 0): "fx", (1, 1): "fy", (0, 2): "cx", (1, 2): "cy"}
+
+
 def as_intrinsics(intrinsics, source: str = "intrinsics") -> np.ndarray:
-    """A 3×3 camera matrix from a 3×3 array or the four numbers (fx, fy, cx, cy)."""
+    """A 3×3 camera matrix from a 3×3 array or the four numbers (fx, fy, cx, cy), checked by :func:`check_intrinsics`."""
     try:
         K = np.asarray(intrinsics, dtype=np.float64)
     except (TypeError, ValueError):
         raise UserError(f"{source}: intrinsics are not numbers; pass a 3x3 matrix K or fx,fy,cx,cy") from None
     if K.shape == (4,):
+        for name, v in zip(("fx", "fy", "cx", "cy"), K):
+            if not np.isfinite(v):
+                raise UserError(f"{source}: intrinsics' {name} is {v}; fx, fy, cx, cy must be finite numbers")
         fx, fy, cx, cy = K
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     elif K.shape != (3, 3):
         raise UserError(f"{source}: intrinsics have shape {K.shape}; pass a 3x3 matrix K or the four numbers fx,fy,cx,cy")
-    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise UserError(f"{source}: intrinsics need finite fx > 0 and fy > 0 (got fx={K[0, 0]}, fy={K[1, 1]})")
+    check_intrinsics(K, source)
     return K
+
+
+def check_intrinsics(K: np.ndarray, source: str) -> None:
+    """Finite entries (the first bad one named), last row ``0 0 1`` (a transposed K is called so), K[1, 0] = 0,
+    fx > 0 and fy > 0."""
+    bad = np.argwhere(~np.isfinite(K))
+    if len(bad):
+        r, c = map(int, bad[0])
+        name = f"K[{r}][{c}]" + (f" ({_K_NAMES[r, c]})" if (r, c) in _K_NAMES else "")
+        raise UserError(f"{source}: intrinsics' {name} is {K[r, c]}; every entry of K must be a finite number")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)):
+        row = ", ".join(f"{v:g}" for v in K[2])
+        if np.allclose(K[:, 2], (0.0, 0.0, 1.0)) and K[2, :2].any():
+            raise ImplausibleInputError(
+                f"{source}: intrinsics' last row is ({row}), not (0, 0, 1): transposed? K is "
+                "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (ROS CameraInfo.k is row-major); pass K.T")
+        raise ImplausibleInputError(f"{source}: intrinsics' last row is ({row}); a camera matrix's last row is (0, 0, 1)")
+    if K[1, 0] != 0:
+        raise ImplausibleInputError(f"{source}: intrinsics' K[1][0] is {K[1, 0]:g}; a camera matrix is "
+                                    "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    for (r, c), name in (((0, 0), "fx"), ((1, 1), "fy")):
+        if K[r, c] <= 0:
+            raise UserError(f"{source}: intrinsics' {name} is {K[r, c]:g}; the focal lengths fx and fy must be > 0 "
+                            "(pixels)")
 
 
 def check_principal_point(K: np.ndarray, shape: tuple[int, int], source: str) -> None:
@@ -125,8 +220,9 @@ def check_principal_point(K: np.ndarray, shape: tuple[int, int], source: str) ->
     h, w = shape
     cx, cy = K[0, 2], K[1, 2]
     if not (0 <= cx <= w and 0 <= cy <= h):
-        raise UserError(f"{source}: depth image is {w}x{h} but the intrinsics' principal point is ({cx:g}, {cy:g}); "
-                        "the depth must have the resolution the intrinsics were calibrated for")
+        raise ImplausibleInputError(
+            f"{source}: depth image is {w}x{h} but the intrinsics' principal point is ({cx:g}, {cy:g}); "
+            "the depth must have the resolution the intrinsics were calibrated for")
 
 
 # ---------------------------------------------------------------- files

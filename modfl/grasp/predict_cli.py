@@ -85,10 +85,7 @@ def command(
     """Ranked 6-DoF grasps (camera frame) of a trained model for a depth image or a point cloud."""
     from modfl.grasp.inference import GraspPredictor, PredictOptions
 
-    if out is not None and out.suffix != ".npy":
-        raise UserError(f"--out {out}: grasps are written as .npy (graspnetAPI's format); use a .npy name")
-    if png is not None and png.suffix.lower() != ".png":
-        raise UserError(f"--png {png}: use a .png name")
+    check_outputs(out, png)
     options = PredictOptions(top_k=top_k, nms=nms, collision_thresh=collision_thresh, collision_voxel=collision_voxel,
                              approach_dist=approach_dist).validate()
     sampling_seed = parse_seed(seed)
@@ -98,6 +95,20 @@ def command(
 
     _write_outputs(out, png, obs, pred, predictor)
     _show(pred, predictor, options, sampling_seed, rows, quiet, json_flag, out, png)
+
+
+def check_outputs(out: Optional[Path], png: Optional[Path]) -> None:
+    """Every output path is refused before anything is read or predicted if it cannot be written (a read-only or
+    virtual file system, a directory, a file where a folder should be, a symlink loop)."""
+    from modfl.core.checks import check_output_file
+
+    if out is not None and out.suffix != ".npy":
+        raise UserError(f"--out {out}: grasps are written as .npy (graspnetAPI's format); use a .npy name")
+    if png is not None and png.suffix.lower() != ".png":
+        raise UserError(f"--png {png}: use a .png name")
+    for path, flag in ((out, "--out"), (png, "--png")):
+        if path is not None:
+            check_output_file(path, flag)
 
 
 def _write_outputs(out: Optional[Path], png: Optional[Path], obs, pred, predictor) -> None:
@@ -119,7 +130,12 @@ def _show(pred, predictor, options, sampling_seed, rows: int, quiet: bool, json_
     from rich.markup import escape
 
     c, t = pred.counts, pred.timings
-    console = Console(quiet=quiet, stderr=json_flag)
+    if pred.reason:  # an empty frame: one line, even with --quiet (the JSON carries the same reason)
+        written = [f"an empty (0, 17) {out}"] * (out is not None) + [f"{png}"] * (png is not None)
+        Console(stderr=True).print(escape(f"0 grasps: {pred.source}: {pred.reason}"
+                                          + (f"; wrote {' and '.join(written)}" if written else "")),
+                                   soft_wrap=True, highlight=False)
+    console = Console(quiet=quiet or bool(pred.reason), stderr=json_flag)
     console.print(grasp_table(pred, rows, f"best grasps ({len(pred)} returned, camera frame)"))
     console.print(escape(
         f"{c['observed']} points observed, {c['sampled']} sampled; {c['raw']} grasps, {c['after_collision']} after "
