@@ -5,14 +5,18 @@ saved as a minimal run directory:
 - well-formed but implausible input (metres with scale 1000, millimetres with scale 1, a transposed K, a principal
   point outside the image, a NaN entry) is refused with its likely cause: `ImplausibleInputError` / one line, exit 2;
 - a frame without valid depth is an empty result with a reason (API and CLI, exit 0), not an error;
-- every output path is checked before anything is read or predicted.
+- every output path is checked before anything is read or predicted;
+- the ROS 2 example's image conversion (`depth_from_ros_image`) and the node itself, against stand-in ROS modules.
 """
 
 import json
 import os
+import re
 import subprocess
 import sys
+import types
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,9 +24,10 @@ import torch
 
 from modfl.errors import UserError
 from modfl.grasp import GraspPredictor, Observation, PredictOptions, predict
-from modfl.grasp.observation import ImplausibleInputError, as_intrinsics, parse_intrinsics
+from modfl.grasp.observation import ImplausibleInputError, as_intrinsics, depth_from_ros_image, parse_intrinsics
 
 MODFL = str(Path(sys.executable).parent / "modfl")
+DOC = Path(__file__).resolve().parents[1] / "docs" / "robot.md"
 H, W = 90, 160
 K = np.array([[100.0, 0.0, 80.0], [0.0, 100.0, 45.0], [0.0, 0.0, 1.0]])
 
@@ -244,3 +249,109 @@ def test_cli_unwritable_out_is_one_line_exit_2(run_dir, files):
     line = one_line_error(run("predict", run_dir, "--depth", files / "mm.npy", "--intrinsics", files / "K.npy",
                               "--out", "/proc/grasps.npy"))
     assert "--out /proc/grasps.npy" in line
+
+
+# ------------------------------------------------------------------ ROS images and the ROS 2 node (item 9)
+
+
+def image_msg(depth: np.ndarray, encoding: str, pad: int = 0, bigendian: bool = False, as_list: bool = False):
+    h, w = depth.shape
+    rows = np.zeros((h, w * depth.itemsize + pad), np.uint8)
+    be = depth.astype(depth.dtype.newbyteorder(">" if bigendian else "<"))
+    rows[:, :w * depth.itemsize] = np.frombuffer(be.tobytes(), np.uint8).reshape(h, -1)
+    data = rows.tobytes()
+    return SimpleNamespace(data=list(data) if as_list else data, height=h, width=w, step=rows.shape[1],
+                           encoding=encoding, is_bigendian=int(bigendian), header=None)
+
+
+def test_ros_image_conversion_respects_step_byte_order_and_encoding():
+    import array
+
+    mm = tabletop_mm()
+    for pad, big, as_list in ((0, False, False), (6, False, False), (4, True, False), (2, True, True)):
+        msg = image_msg(mm, "16UC1", pad, big, as_list)
+        depth, scale = depth_from_ros_image(msg)
+        assert scale == 1000.0 and depth.dtype == np.uint16 and depth.dtype.isnative
+        np.testing.assert_array_equal(depth, mm)
+    msg = image_msg(mm, "16UC1", 8)
+    msg.data = array.array("B", msg.data)  # what rclpy hands over
+    np.testing.assert_array_equal(depth_from_ros_image(msg)[0], mm)
+    metres = np.where(mm > 0, mm / 1000, np.nan).astype(np.float32)
+    depth, scale = depth_from_ros_image(image_msg(metres, "32FC1", 12, True))
+    assert scale == 1.0 and depth.dtype == np.float32
+    np.testing.assert_array_equal(depth, metres)
+    np.testing.assert_allclose(Observation.from_depth(depth, K, depth_scale=scale).points,
+                               Observation.from_depth(mm, K).points, atol=1e-6)
+    for bad, expect in ((image_msg(mm.astype(np.uint8), "mono8"), "encoding 'mono8'"),
+                        (image_msg(mm, "rgb8"), "encoding 'rgb8'"),
+                        (SimpleNamespace(**{**vars(image_msg(mm, "16UC1")), "step": W}), "a row needs at least"),
+                        (SimpleNamespace(**{**vars(image_msg(mm, "16UC1")), "height": H + 1}), "bytes of data")):
+        with pytest.raises(UserError, match=re.escape(expect)):
+            depth_from_ros_image(bad)
+
+
+def fake_ros(params: dict, published: list, logged: list) -> dict:
+    """Stand-ins for rclpy, sensor_msgs, geometry_msgs: enough to build the docs' node and call its callbacks."""
+    class Node:
+        def __init__(self, name):
+            self.subscriptions = []
+
+        def declare_parameter(self, name, default):
+            return SimpleNamespace(value=params.get(name, default))
+
+        def create_subscription(self, kind, topic, callback, qos):
+            self.subscriptions.append((kind, topic, callback, qos))
+
+        def create_publisher(self, kind, topic, qos):
+            return SimpleNamespace(publish=published.append)
+
+        def get_logger(self):
+            return SimpleNamespace(error=lambda m, **k: logged.append(("error", m)),
+                                   warn=lambda m, **k: logged.append(("warn", m)))
+
+    class Pose:
+        def __init__(self):
+            self.position, self.orientation = SimpleNamespace(), SimpleNamespace()
+
+    class PoseArray:
+        def __init__(self, header=None):
+            self.header, self.poses = header, []
+
+    rclpy = types.ModuleType("rclpy")
+    rclpy.init, rclpy.spin = (lambda: None), (lambda node: None)
+    mods = {"rclpy": rclpy, "rclpy.node": types.ModuleType("rclpy.node"), "rclpy.qos": types.ModuleType("rclpy.qos"),
+            "sensor_msgs": types.ModuleType("sensor_msgs"), "sensor_msgs.msg": types.ModuleType("sensor_msgs.msg"),
+            "geometry_msgs": types.ModuleType("geometry_msgs"),
+            "geometry_msgs.msg": types.ModuleType("geometry_msgs.msg")}
+    mods["rclpy.node"].Node = Node
+    mods["rclpy.qos"].qos_profile_sensor_data = "sensor-data"
+    mods["sensor_msgs.msg"].CameraInfo, mods["sensor_msgs.msg"].Image = "CameraInfo", "Image"
+    mods["geometry_msgs.msg"].Pose, mods["geometry_msgs.msg"].PoseArray = Pose, PoseArray
+    return mods
+
+
+def test_ros2_node_of_the_docs_handles_encodings_empty_frames_and_qos(run_dir, monkeypatch):
+    pytest.importorskip("scipy")
+    text = DOC.read_text()
+    section = text[text.index("### In a ROS 2 node"):text.index("## Coordinate frames")]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert 'device="cuda"' not in code
+    published, logged = [], []
+    for name, mod in fake_ros({"checkpoint": str(run_dir)}, published, logged).items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    ns = {}
+    exec(compile(code, str(DOC), "exec"), ns)
+    node = ns["GraspNode"]()
+    assert {q for *_, q in node.subscriptions} == {"sensor-data"}  # best-effort camera drivers match it
+    assert str(node.predictor.device) == ("cuda" if torch.cuda.is_available() else "cpu")
+    on_info, on_depth = (cb for _, _, cb, _ in node.subscriptions)
+    on_info(SimpleNamespace(k=K.ravel().tolist()))
+    mm = tabletop_mm()
+    on_depth(image_msg(mm, "16UC1", pad=10))
+    on_depth(image_msg(np.where(mm > 0, mm / 1000, np.nan).astype(np.float32), "32FC1", bigendian=True))
+    on_depth(image_msg(np.zeros((H, W), np.uint16), "16UC1"))
+    on_depth(image_msg(mm.astype(np.uint8), "mono8"))
+    assert len(published) == 3 and len(published[0].poses) > 0 and len(published[2].poses) == 0
+    assert len(published[1].poses) == len(published[0].poses)
+    assert [kind for kind, _ in logged] == ["warn", "error"]
+    assert "no pixel has depth" in logged[0][1] and "mono8" in logged[1][1]

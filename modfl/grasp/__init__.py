@@ -11,6 +11,7 @@ _LAZY = {
     "Prediction": "modfl.grasp.inference",
     "Observation": "modfl.grasp.observation",
     "ImplausibleInputError": "modfl.grasp.observation",
+    "depth_from_ros_image": "modfl.grasp.observation",
 }
 
 

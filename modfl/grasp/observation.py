@@ -8,7 +8,7 @@ points from it; the collision filter uses all of it.
 
 File readers for the CLI and for scripts: :func:`read_cloud` (.ply / .pcd via open3d, .npy), :func:`read_depth`
 (16-bit PNG via pillow, .npy), :func:`read_mask` (PNG / .npy, nonzero = keep) and :func:`parse_intrinsics`
-(a 3×3 .npy or ``fx,fy,cx,cy``).
+(a 3×3 .npy or ``fx,fy,cx,cy``); :func:`depth_from_ros_image` for ``sensor_msgs/Image`` depth messages.
 
 Well-formed input that would silently put the cloud in the wrong place is refused with its likely cause
 (:class:`ImplausibleInputError`): depth whose median valid value, after scaling, lies outside
@@ -223,6 +223,39 @@ def check_principal_point(K: np.ndarray, shape: tuple[int, int], source: str) ->
         raise ImplausibleInputError(
             f"{source}: depth image is {w}x{h} but the intrinsics' principal point is ({cx:g}, {cy:g}); "
             "the depth must have the resolution the intrinsics were calibrated for")
+
+
+# ---------------------------------------------------------------- ROS images
+
+# sensor_msgs/Image depth encodings (REP 118): 16-bit unsigned millimetres or 32-bit float metres
+ROS_DEPTH_ENCODINGS = {"16UC1": (np.uint16, 1000.0), "32FC1": (np.float32, 1.0)}
+
+
+def depth_from_ros_image(msg) -> tuple[np.ndarray, float]:
+    """(depth (H, W), depth_scale) from a ``sensor_msgs/Image`` (or anything with its fields: ``data``, ``height``,
+    ``width``, ``step``, ``encoding``, ``is_bigendian``). Rows are ``step`` bytes apart (drivers may pad them); the
+    byte order follows ``is_bigendian``. ``16UC1`` is millimetres (scale 1000), ``32FC1`` metres (scale 1); any
+    other encoding is refused, since reading it as depth would put the cloud in the wrong place."""
+    encoding = str(msg.encoding)
+    if encoding not in ROS_DEPTH_ENCODINGS:
+        raise UserError(f"depth image encoding {encoding!r}: pass a depth image, 16UC1 (millimetres) or 32FC1 "
+                        "(metres), e.g. the camera's depth/image_rect_raw topic")
+    dtype, scale = ROS_DEPTH_ENCODINGS[encoding]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row = w * np.dtype(dtype).itemsize
+    if h < 1 or w < 1 or step < row:
+        raise UserError(f"depth image {w}x{h} {encoding} has step {step} bytes; a row needs at least {row}")
+    try:  # bytes, or rclpy's array.array('B'): no copy
+        buf = np.frombuffer(msg.data, np.uint8)
+    except TypeError:  # a list of ints
+        buf = np.asarray(msg.data, np.uint8)
+    if buf.size < step * (h - 1) + row:
+        raise UserError(f"depth image {w}x{h} {encoding} (step {step}) needs {step * (h - 1) + row} bytes of data, "
+                        f"got {buf.size}")
+    rows = np.lib.stride_tricks.as_strided(buf, (h, row), (step, 1))  # the padding after each row is skipped
+    order = ">" if msg.is_bigendian else "<"
+    depth = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(order)).reshape(h, w)
+    return depth.astype(dtype, copy=False), scale
 
 
 # ---------------------------------------------------------------- files
