@@ -139,7 +139,8 @@ def check_depth_scale(d: np.ndarray, depth_scale, source: str) -> float:
     try:
         scale = float(depth_scale)
     except (TypeError, ValueError):
-        raise UserError(f"{source}: depth scale {depth_scale!r} is not a number (raw units per metre: 1000 for mm)") from None
+        raise UserError(f"{source}: depth scale {depth_scale!r} is not a number "
+                        "(raw units per metre: 1000 for mm)") from None
     if not np.isfinite(scale) or scale <= 0:
         raise UserError(f"{source}: depth scale is {depth_scale}; it must be > 0 (raw units per metre: 1000 for mm)")
     if d.dtype.kind in "iu" and scale <= 1:
@@ -173,7 +174,8 @@ _K_NAMES = {(0, 0): "fx", (1, 1): "fy", (0, 2): "cx", (1, 2): "cy"}
 
 
 def as_intrinsics(intrinsics, source: str = "intrinsics") -> np.ndarray:
-    """A 3×3 camera matrix from a 3×3 array or the four numbers (fx, fy, cx, cy), checked by :func:`check_intrinsics`."""
+    """A 3×3 camera matrix from a 3×3 array or the four numbers (fx, fy, cx, cy), checked by
+    :func:`check_intrinsics`."""
     try:
         K = np.asarray(intrinsics, dtype=np.float64)
     except (TypeError, ValueError):
@@ -204,7 +206,8 @@ def check_intrinsics(K: np.ndarray, source: str) -> None:
             raise ImplausibleInputError(
                 f"{source}: intrinsics' last row is ({row}), not (0, 0, 1): transposed? K is "
                 "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (ROS CameraInfo.k is row-major); pass K.T")
-        raise ImplausibleInputError(f"{source}: intrinsics' last row is ({row}); a camera matrix's last row is (0, 0, 1)")
+        raise ImplausibleInputError(f"{source}: intrinsics' last row is ({row}); a camera matrix's last row is "
+                                    "(0, 0, 1)")
     if K[1, 0] != 0:
         raise ImplausibleInputError(f"{source}: intrinsics' K[1][0] is {K[1, 0]:g}; a camera matrix is "
                                     "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
@@ -268,7 +271,7 @@ def _suffix(path: Path, allowed: tuple[str, ...], what: str, hint: str = "") -> 
         raise UserError(f"{path}: unknown {what} file type {suffix or '(none)'!r}; use {', '.join(allowed)}{hint}")
     if not path.is_file():
         kind = describe_path(path)
-        raise UserError(f"{path}: {'no such file' if kind == 'does not exist' else kind + ', not a ' + what + ' file'}")
+        raise UserError(f"{path}: " + ("no such file" if kind == "does not exist" else f"{kind}, not a {what} file"))
     return suffix
 
 
@@ -347,7 +350,8 @@ def parse_intrinsics(text: str) -> np.ndarray:
         path = Path(text)
         if not path.is_file():
             kind = describe_path(path)
-            raise UserError(f"{path}: {'no such intrinsics file' if kind == 'does not exist' else kind + ', not an intrinsics file'}")
+            why = "no such intrinsics file" if kind == "does not exist" else f"{kind}, not an intrinsics file"
+            raise UserError(f"{path}: {why}")
         return as_intrinsics(_load_npy(path), str(path))
     parts = [p for p in text.replace(" ", ",").split(",") if p]
     try:
