@@ -10,6 +10,8 @@ _LAZY = {
     "PredictOptions": "modfl.grasp.inference",
     "Prediction": "modfl.grasp.inference",
     "Observation": "modfl.grasp.observation",
+    "ImplausibleInputError": "modfl.grasp.observation",
+    "depth_from_ros_image": "modfl.grasp.observation",
 }
 
 
