@@ -23,6 +23,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import stat
 import sys
 from dataclasses import dataclass, field
@@ -60,6 +61,16 @@ _DTYPE_NAME = {v: k for k, v in DTYPES.items()}
 _ITEMSIZE = {k: torch.empty((), dtype=v).element_size() for k, v in DTYPES.items()}
 _FLOATING = {"F64", "F32", "F16", "BF16"}
 _MAX_RANK = 16
+# A safetensors header nests three levels: the header object, a tensor entry (or the metadata map), a shape or offsets
+# list. A body is a small JSON object; 32 levels leave room for a configuration's tables and stay far below Python's
+# recursion limit, which json.loads reaches near 1,000 levels (RecursionError: not a reason, a crash).
+MAX_HEADER_DEPTH = 3
+MAX_BODY_DEPTH = 32
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_ONE_KIND = bytes.maketrans(b"{}", b"[]")
+# in a skeleton (`_skeleton`): the metadata key and a flat map of strings to strings after it
+_METADATA_KEY = re.compile(rb'"M"\s*:\s*')
+_FLAT_MAP = re.compile(rb'\{\s*(?:""\s*:\s*""\s*(?:,\s*""\s*:\s*""\s*)*)?\}')
 
 
 class Incomplete(UserError):
@@ -270,9 +281,67 @@ def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _parse_header(raw: bytes, limits: Limits) -> tuple[dict[str, str], dict[str, tuple[str, tuple[int, ...]]], dict]:
+def _skeleton(text: bytes) -> bytes | None:
+    """The JSON text `text` with every string replaced by `""` (and the string `__metadata__` by `"M"`), or None when
+    a string is not terminated. Escaped backslashes and quotes are cut first, so every quote left delimits a string;
+    all of it splits and joins at C speed, without a regular expression that could backtrack."""
+    parts = text.replace(b"\\\\", b"").replace(b'\\"', b"").split(b'"')
+    if len(parts) % 2 == 0:
+        return None
+    pieces = parts[:]
+    pieces[1::2] = [b'"M"' if s == b"__metadata__" else b'""' for s in parts[1::2]]
+    return b"".join(pieces)
+
+
+def _depth_within(skeleton: bytes, depth: int) -> bool | None:
+    """Whether the brackets of a skeleton nest at most `depth` deep (True), deeper (False) or do not pair up (None)."""
+    brackets = skeleton.translate(None, _NOT_BRACKETS)
+    if brackets.count(b"[") != brackets.count(b"]") or brackets.count(b"{") != brackets.count(b"}"):
+        return None
+    # one kind of bracket from here (json.loads refuses `[}` later): bytes.replace removes the pairs present before
+    # the pass, not those a removal brings together, so each pass peels exactly one level of a balanced text
+    brackets = brackets.translate(_ONE_KIND)
+    for _ in range(depth):
+        if not brackets:
+            return True
+        brackets = brackets.replace(b"[]", b"")
+    return True if not brackets else (False if b"[]" in brackets else None)
+
+
+def nesting_within(text: bytes, depth: int) -> bool | None:
+    """Whether the JSON text `text` nests at most `depth` levels deep (True), deeper (False), or is not JSON at all
+    (None: a string not terminated, brackets that do not pair up), found without parsing or recursing: strings cut out,
+    everything but brackets dropped, and each of `depth` passes removes the innermost pairs, so balanced text of depth
+    d is gone after d passes."""
+    skeleton = _skeleton(text)
+    return None if skeleton is None else _depth_within(skeleton, depth)
+
+
+def _precheck_header(raw: bytes) -> None:
+    """The checks a header passes before it is parsed at all (so nothing recurses, and nothing is built for a header
+    that is not a safetensors one): ASCII, brackets nested at most `MAX_HEADER_DEPTH` deep, and the metadata, where
+    there is one, a flat map of strings to strings (what safetensors metadata is)."""
     if raw[:1] != b"{":
         raise Rejected("header is not a JSON object (not a safetensors file)")
+    if not raw.isascii():
+        raise Rejected("header is not ASCII (a safetensors header written by modfl is)")
+    skeleton = _skeleton(raw)
+    if skeleton is None:
+        raise Rejected("header is not valid JSON (a string is not terminated)")
+    nesting = _depth_within(skeleton, MAX_HEADER_DEPTH)
+    if nesting is False:
+        raise Rejected(f"header nests deeper than {MAX_HEADER_DEPTH} levels (a safetensors header has "
+                       f"{MAX_HEADER_DEPTH}); refused before parsing it")
+    if nesting is None:
+        raise Rejected("header is not valid JSON (its brackets do not pair up)")
+    if not all(_FLAT_MAP.match(skeleton, m.end()) for m in _METADATA_KEY.finditer(skeleton)):
+        raise Rejected("header metadata is not a flat map of strings to strings (safetensors metadata is); "
+                       "not a modfl drop message")
+
+
+def _load_header(raw: bytes) -> tuple[dict, dict[str, str]]:
+    """(tensor entries, metadata) of a header that passed `_precheck_header`; the version and metadata fields checked."""
+    _precheck_header(raw)
     try:
         header = json.loads(raw.decode("ascii"), object_pairs_hook=_no_duplicates, parse_constant=_reject_constant)
     except (UnicodeDecodeError, ValueError) as e:
@@ -295,25 +364,34 @@ def _parse_header(raw: bytes, limits: Limits) -> tuple[dict[str, str], dict[str,
     if alg != PAYLOAD_ALGORITHM:
         raise Rejected(f"payload digest algorithm {alg[:16]!r} is not supported (this modfl verifies "
                        f"{PAYLOAD_ALGORITHM})")
+    return header, meta
+
+
+def _check_entry(n: str, e, limits: Limits) -> tuple[tuple[str, tuple[int, ...]], tuple[int, int]]:
+    """((dtype, shape), (begin, end)) of one tensor entry of a header, checked."""
+    if not isinstance(e, dict) or set(e) != {"dtype", "shape", "data_offsets"}:
+        raise Rejected(f"tensor {n[:80]!r}: malformed header entry")
+    dt, shape, off = e["dtype"], e["shape"], e["data_offsets"]
+    if dt not in DTYPES:
+        raise Rejected(f"tensor {n[:80]!r}: dtype {str(dt)[:16]!r} is not allowed")
+    if (not isinstance(shape, list) or len(shape) > _MAX_RANK
+            or not all(_is_int(s) and 0 <= s < 2 ** 62 for s in shape)):
+        raise Rejected(f"tensor {n[:80]!r}: malformed shape")
+    if not isinstance(off, list) or len(off) != 2 or not all(_is_int(o) and 0 <= o <= limits.max_file_bytes for o in off):
+        raise Rejected(f"tensor {n[:80]!r}: data offsets malformed or beyond the size limit")
+    nbytes = math.prod(shape) * _ITEMSIZE[dt]
+    if off[1] - off[0] != nbytes:
+        raise Rejected(f"tensor {n[:80]!r}: data offsets span {off[1] - off[0]} bytes, shape and dtype need {nbytes}")
+    return (dt, tuple(shape)), (off[0], off[1])
+
+
+def _parse_header(raw: bytes, limits: Limits) -> tuple[dict[str, str], dict[str, tuple[str, tuple[int, ...]]], dict]:
+    header, meta = _load_header(raw)
     if len(header) > limits.max_tensors:
         raise Rejected(f"{len(header)} tensors, more than the limit of {limits.max_tensors}")
     entries, offsets = {}, {}
     for n, e in header.items():
-        if not isinstance(e, dict) or set(e) != {"dtype", "shape", "data_offsets"}:
-            raise Rejected(f"tensor {n[:80]!r}: malformed header entry")
-        dt, shape, off = e["dtype"], e["shape"], e["data_offsets"]
-        if dt not in DTYPES:
-            raise Rejected(f"tensor {n[:80]!r}: dtype {str(dt)[:16]!r} is not allowed")
-        if (not isinstance(shape, list) or len(shape) > _MAX_RANK
-                or not all(_is_int(s) and 0 <= s < 2 ** 62 for s in shape)):
-            raise Rejected(f"tensor {n[:80]!r}: malformed shape")
-        if not isinstance(off, list) or len(off) != 2 or not all(_is_int(o) and 0 <= o <= limits.max_file_bytes for o in off):
-            raise Rejected(f"tensor {n[:80]!r}: data offsets malformed or beyond the size limit")
-        nbytes = math.prod(shape) * _ITEMSIZE[dt]
-        if off[1] - off[0] != nbytes:
-            raise Rejected(f"tensor {n[:80]!r}: data offsets span {off[1] - off[0]} bytes, shape and dtype need {nbytes}")
-        entries[n] = (dt, tuple(shape))
-        offsets[n] = (off[0], off[1])
+        entries[n], offsets[n] = _check_entry(n, e, limits)
     pos = 0
     for n in sorted(offsets, key=lambda k: offsets[k]):
         if offsets[n][0] != pos:
@@ -454,6 +532,38 @@ def _all_finite(t: torch.Tensor) -> bool:
     return math.isfinite(float(t.sum())) or bool(torch.isfinite(t).all())
 
 
+def non_finite(tensors: Mapping[str, torch.Tensor]) -> str | None:
+    """The name of the first floating tensor (in name order) holding a NaN or Inf, else None: what `open_message`
+    refuses, for a sender to check before it signs and publishes."""
+    for n in sorted(tensors):
+        t = tensors[n].detach()
+        if t.is_floating_point() and t.numel() and not _all_finite(t.reshape(-1)):
+            return n
+    return None
+
+
+# The federation's accumulator refuses a tensor whose squared norm exceeds float32's range (core/accumulator.py), and
+# a refusal there stops the server. What would come close is refused before (a margin of 4 in the square): an enrolled
+# client's finite but enormous update is quarantined with its reason, and never stops the federation.
+SQ_NORM_LIMIT = float(torch.finfo(torch.float32).max) / 4
+
+
+def too_large_to_average(tensors: Mapping[str, torch.Tensor]) -> str | None:
+    """The name of the first floating tensor (in name order) whose squared norm exceeds `SQ_NORM_LIMIT`, else None.
+    One min/max reduction per tensor; only a tensor whose largest value could reach the limit pays for its norm."""
+    for n in sorted(tensors):
+        t = tensors[n].detach().reshape(-1)
+        if not t.is_floating_point() or not t.numel():
+            continue
+        lo, hi = torch.aminmax(t)
+        m = max(abs(float(lo)), abs(float(hi)))
+        if m * m * t.numel() <= SQ_NORM_LIMIT:
+            continue
+        if not float(torch.linalg.vector_norm(t, dtype=torch.float64)) ** 2 <= SQ_NORM_LIMIT:
+            return n
+    return None
+
+
 def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping[str, Any],
                  limits: Limits = DEFAULT_LIMITS, spec: Mapping[str, Any] | None = None) -> Message:
     """Read and verify one message; the tensors view the file's bytes without a copy.
@@ -487,8 +597,20 @@ def _verified_body(meta: Mapping[str, str], verify_key: _keys.Ed25519PublicKey, 
     for k in ("round", "phase"):
         if not (meta[k].isdigit() and meta[k].isascii()):
             raise Rejected(f"{k} {meta[k][:20]!r} is not a decimal number")
+    return body_of(meta)
+
+
+def body_of(meta: Mapping[str, str]) -> dict:
+    """The JSON object in a message's `body` field (else Rejected): nesting checked before it is parsed, so a deep body
+    (signed by an enrolled but malicious client, or unverified, as `modfl drop status` reads it) is a reason, not a
+    RecursionError."""
+    text = meta.get("body")
+    if not isinstance(text, str) or not text.isascii():
+        raise Rejected("body is not an ASCII JSON string")
+    if nesting_within(text.encode("ascii"), MAX_BODY_DEPTH) is not True:
+        raise Rejected(f"body is not valid JSON or nests deeper than {MAX_BODY_DEPTH} levels")
     try:
-        body = json.loads(meta["body"], parse_constant=_reject_constant)
+        body = json.loads(text, parse_constant=_reject_constant)
     except ValueError:
         raise Rejected("body is not valid JSON") from None
     if not isinstance(body, dict):
