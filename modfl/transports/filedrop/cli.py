@@ -27,6 +27,12 @@ err = Console(stderr=True)
 HOME_FILE = "drop-server.json"
 
 
+def _log_line(msg: str) -> None:
+    """One line of the server's log (stderr), never wrapped: a supervisor's journal keeps lines, not a terminal's
+    width."""
+    err.print(escape(msg), soft_wrap=True)
+
+
 def _home(home: Path) -> dict:
     path = Path(home) / HOME_FILE
     if not path.is_file():
@@ -87,7 +93,7 @@ def enroll(home: Path = typer.Argument(..., help="server home"),
               f"modfl drop client {dest} --drop DROP --data ROOT")
 
 
-def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, poll: float):
+def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, poll: float, quarantine=None):
     from modfl.core.rundir import RunDir, load_toml
     from modfl.session import Assembled, resolve_config
     from modfl.transports.filedrop.enrolment import load_server_state
@@ -113,7 +119,7 @@ def _server(home: Path, once: bool, deadline: float | None, quorum: int | None, 
 
     def make(template):
         return FileDropTransport(layout, st, names, template, deadline_s=deadline, quorum=quorum, poll_s=poll,
-                                 once=once, log=lambda m: err.print(escape(m)))
+                                 once=once, log=_log_line, quarantine=quarantine)
 
     asm = Assembled(cfg, rd, remote=(make, samples))
     if fresh:
@@ -130,22 +136,71 @@ def serve(home: Path = typer.Argument(..., help="server home"),
           deadline: Optional[float] = typer.Option(None, help="close a phase after this many seconds if a quorum "
                                                    "answered"),
           quorum: Optional[int] = typer.Option(None, help="updates needed to close at the deadline (default 1)"),
-          poll: float = typer.Option(5.0, help="seconds between looks at the drop")) -> None:
-    """Run the federation's server over the drop; writes the same run directory as modfl train (HOME/run)."""
-    from modfl.session import finish_run
+          poll: float = typer.Option(5.0, help="seconds between looks at the drop"),
+          quarantine_files: Optional[int] = typer.Option(None, "--quarantine-files",
+                                                         help="the most files the quarantine keeps, oldest removed "
+                                                         "first (default 1000, or what this home last used)"),
+          quarantine_mb: Optional[float] = typer.Option(None, "--quarantine-mb",
+                                                        help="the most megabytes the quarantine keeps (default 1000, "
+                                                        "or what this home last used)")) -> None:
+    """Run the federation's server over the drop; writes the same run directory as modfl train (HOME/run).
+
+    Without --once it is a service: a transient write error (a full disk, a read-only folder) is waited out and
+    retried, one line per retry; with --once it is one line and exit 2."""
     from modfl.transports.filedrop.server import DropPending
     if quorum is not None and quorum < 1:
         raise ConfigError("--quorum must be >= 1")
-    asm, rd = _server(home, once, deadline, quorum, poll)
+    limits = _quarantine_limits(home, quarantine_files, quarantine_mb)
     try:
-        asm.federation.run()
+        summary, rd = _serve_once(home, deadline, quorum, poll, limits) if once else \
+            _serve_retrying(home, deadline, quorum, poll, limits)
     except DropPending as p:
         out.print(f"waiting: {escape(str(p))}")
         return
-    summary = finish_run(asm, rd.path)
     fe = summary.get("final_eval") or {}
     out.print(f"federation finished: {summary['rounds_completed']} rounds, {summary['gb_total']:.4f} GB; "
               f"run directory {rd.path}" + (f"; overall AP {fe['overall/AP']:.2f}" if "overall/AP" in fe else ""))
+
+
+def _quarantine_limits(home: Path, files: int | None, mb: float | None):
+    """The quarantine's limits from the options; None where neither is given (the home's last, else the defaults)."""
+    from modfl.transports.filedrop.quarantine import QuarantineBook, QuarantineLimits
+    if files is not None and files < 1:
+        raise ConfigError("--quarantine-files must be >= 1")
+    if mb is not None and not mb > 0:
+        raise ConfigError("--quarantine-mb must be > 0")
+    if files is None and mb is None:
+        return None
+    _home(home)
+    last = QuarantineBook(Path(home) / "state", None).limits
+    return QuarantineLimits(max_files=files if files is not None else last.max_files,
+                            max_bytes=int(mb * 1e6) if mb is not None else last.max_bytes)
+
+
+def _serve_once(home: Path, deadline, quorum, poll, limits):
+    from modfl.session import finish_run
+    asm, rd = _server(home, True, deadline, quorum, poll, limits)
+    asm.federation.run()
+    return finish_run(asm, rd.path), rd
+
+
+def _serve_retrying(home: Path, deadline, quorum, poll, limits, backoff=None):
+    """The server as a service: on a transient write error (`faults.transient_os_error`) wait (`Backoff`: one line per
+    retry, waits doubling up to 5 minutes) and start again from what is on disk, as a restart would: every step is
+    idempotent and resumes from the last checkpoint, the kept updates and the drop, so nothing saved is lost."""
+    from modfl.session import finish_run
+    from modfl.transports.filedrop.faults import Backoff, transient_os_error
+    backoff = backoff or Backoff(_log_line)
+    while True:
+        try:
+            asm, rd = _server(home, False, deadline, quorum, poll, limits)
+            asm.federation.run()
+            return finish_run(asm, rd.path), rd
+        except Exception as e:
+            cause = transient_os_error(e)
+            if cause is None:
+                raise
+            backoff.wait(cause, "the server could not write")
 
 
 @app.command()
@@ -165,7 +220,7 @@ def client(bundle: Path = typer.Argument(..., help="the bundle from modfl drop e
         raise ConfigError("give exactly one of --data ROOT (this robot's data) or --shard I/N")
     cd = ClientData(root=data, shard=parse_shard(shard) if shard else None)
     state_dir = Path(state) if state else Path(bundle) / "state"
-    log = (lambda m: None) if quiet else (lambda m: out.print(escape(m)))
+    log = (lambda m: None) if quiet else (lambda m: out.print(escape(m), soft_wrap=True))
     if watch:
         watch_loop(bundle, drop, state_dir, cd, device, poll, log)
         return
@@ -185,7 +240,9 @@ def _phase_rows(home: Path, layout, st, done: int, rounds: int, finished: bool, 
     trusts it. A phase's state comes from its broadcast (closed) and the server's closure record (closed at the deadline);
     a client's cell from its outbox and the broadcast's participants."""
     from modfl.transports.filedrop.client import _EVAL, _client_events
-    from modfl.transports.filedrop.message import Incomplete, Rejected, peek
+    from modfl.transports.filedrop.message import Incomplete, Rejected, body_of, peek
+    from modfl.transports.filedrop.quarantine import QuarantineBook
+    book = QuarantineBook(Path(home) / "state", layout)
     rows = []
     for r, p in _client_events(layout)[-limit:]:
         if p == _EVAL:
@@ -193,12 +250,12 @@ def _phase_rows(home: Path, layout, st, done: int, rounds: int, finished: bool, 
             continue
         try:
             wmeta = peek(layout.work_path(r, p))
-            asked = set(json.loads(wmeta["body"]).get("clients", []))
+            asked = set(body_of(wmeta).get("clients", []))
             name = wmeta.get("phase_name", "")
         except (Incomplete, Rejected, ValueError, KeyError):
             asked, name = set(st.clients), "?"
         try:
-            participants = set(json.loads(peek(layout.broadcast_path(r, p))["body"]).get("participants", asked))
+            participants = set(body_of(peek(layout.broadcast_path(r, p))).get("participants", asked))
             closed = True
         except (Incomplete, Rejected, ValueError, KeyError):
             participants, closed = set(), False
@@ -209,6 +266,8 @@ def _phase_rows(home: Path, layout, st, done: int, rounds: int, finished: bool, 
             sent = layout.update_path(cid, r, p).exists()
             if cid not in asked:
                 cells[cid] = "-"
+            elif sent and cid not in participants and book.known(layout.update_path(cid, r, p), note=False):
+                cells[cid] = "[red]refused (quarantined before)[/]"
             elif closed:
                 cells[cid] = ("accepted" if cid in participants else
                               "[yellow]late, ignored[/]" if sent else "[yellow]absent[/]")
@@ -224,9 +283,9 @@ def _evaluation_row(layout, st, r: int, done: int, rounds: int, finished: bool) 
     Complete once the server has gone past it (`done` rounds checkpointed, `finished` = the run's summary exists): it
     evaluates a round before checkpointing it, except the last round's closing evaluation, which comes after that
     checkpoint and before the summary."""
-    from modfl.transports.filedrop.message import Incomplete, Rejected, peek
+    from modfl.transports.filedrop.message import Incomplete, Rejected, body_of, peek
     try:
-        asked = set(json.loads(peek(layout.evaluate_path(r))["body"]).get("clients", []))
+        asked = set(body_of(peek(layout.evaluate_path(r))).get("clients", []))
     except (Incomplete, Rejected, ValueError, KeyError):
         asked = set(st.clients)
     complete = finished or done > r + 1 or (done == r + 1 and r != rounds - 1)
@@ -247,7 +306,7 @@ def status(home: Path = typer.Argument(..., help="server home")) -> None:
     from modfl.core.rundir import load_toml
     from modfl.transports.filedrop.enrolment import load_server_state
     from modfl.transports.filedrop.layout import DropLayout
-    from modfl.transports.filedrop.quarantine import list_quarantine
+    from modfl.transports.filedrop.quarantine import QuarantineBook, list_quarantine
     info = _home(home)
     st = load_server_state(Path(home) / "state")
     layout = DropLayout(Path(info["drop"]))
@@ -275,8 +334,7 @@ def status(home: Path = typer.Argument(..., help="server home")) -> None:
         for e in q:
             qt.add_row(escape(e.name), escape(e.file), escape(e.reason))
         out.print(qt)
-    else:
-        out.print("quarantine: empty")
+    out.print(escape(QuarantineBook(Path(home) / "state", layout).status_line(q)), soft_wrap=True)
 
 
 PLUGIN = CommandSpec(name="drop", description="file-drop federation between offline robots", typer_app=app)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import time
 from pathlib import Path
@@ -30,12 +31,16 @@ from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
 from modfl.transports.filedrop.keys import fingerprint
 from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, peek, publish,
-                                               spec_of, tensors_digest)
+                                               spec_of, tensors_digest, too_large_to_average)
 from modfl.transports.filedrop.names import SERVER
-from modfl.transports.filedrop.quarantine import quarantine
+from modfl.transports.filedrop.quarantine import QuarantineBook, QuarantineLimits
 
 CONFIG_FILE = "config.safetensors"
 HEADER_SLACK = 1 << 20
+# per tensor of the model, room in a header for its entry and its name listed in a body (a paper update's header is
+# 23 kB for 224 tensors): the header limit stays near 1 MiB, so parsing a hostile one costs little
+HEADER_PER_TENSOR = 4 * 96
+TRIAL_SUFFIX = ".trial"         # an outbox file linked into the state directory, until it verifies
 
 
 class DropPending(Exception):
@@ -92,13 +97,14 @@ class FileDropTransport(Transport):
     deadline_s/quorum: a phase closes when every participant answered, or once `deadline_s` seconds have passed since
     its work file was published and at least `quorum` answered. `once`: never wait; raise DropPending instead.
     `spawn(names, round, phase)`: run those clients' steps now (local subprocess clients of `modfl train`).
+    `quarantine`: the quarantine's limits (default `QuarantineLimits()`, or those this server home last used).
     """
 
     def __init__(self, layout: DropLayout, state: ServerState, clients: Sequence[str],
                  template: Mapping[str, torch.Tensor], *, deadline_s: float | None = None, quorum: int | None = None,
                  poll_s: float = 2.0, once: bool = False,
                  spawn: Callable[[list[str], int, int], None] | None = None,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, quarantine: QuarantineLimits | None = None):
         self.layout, self.st, self.names = layout, state, list(clients)
         self.template = template
         self.deadline_s, self.quorum, self.poll_s, self.once = deadline_s, quorum, poll_s, once
@@ -108,8 +114,12 @@ class FileDropTransport(Transport):
         self._models: tuple[int, dict[int, dict[str, torch.Tensor]]] | None = None
         self._unsynced: list[Path] = []
         update_bytes = sum(t.numel() * t.element_size() for t in template.values())
-        self.limits = Limits(max_file_bytes=update_bytes + HEADER_SLACK)
+        header = HEADER_SLACK + HEADER_PER_TENSOR * len(template) + 4 * sum(len(k) for k in template)
+        self.limits = Limits(max_header_bytes=min(header, Limits().max_header_bytes),
+                             max_file_bytes=update_bytes + header + 8)
+        self.book = QuarantineBook(state.state_dir, layout, quarantine, self.log)
         layout.create(self.names)
+        self._clear_trials()
 
     # -- helpers ------------------------------------------------------------------------------------------------------------
     def _fields(self, r: int, p: int, name: str, base: str, body: dict) -> dict:
@@ -141,6 +151,16 @@ class FileDropTransport(Transport):
             if d.name.startswith("r") and d.name[1:].isdigit() and (before_round is None or int(d.name[1:]) < before_round):
                 shutil.rmtree(d, ignore_errors=True)
 
+    def _clear_trials(self) -> None:
+        """Remove trial copies a killed server left beside the kept files: never verified, never read."""
+        if not self._accepted_dir.is_dir():
+            return
+        for d in self._accepted_dir.iterdir():
+            if d.is_dir():
+                for f in d.iterdir():
+                    if f.name.endswith(TRIAL_SUFFIX):
+                        f.unlink(missing_ok=True)
+
     def _take(self, name: str, r: int, path: Path, expect: Mapping, spec, check=None):
         """Client `name`'s verified message at `path` (an outbox file of round `r`), or None while it is missing or
         incomplete; a Rejected one is quarantined.
@@ -148,51 +168,89 @@ class FileDropTransport(Transport):
         What the server accepted is kept in its state directory (a hard link to the drop's file, a copy across file
         systems) until the round is checkpointed, and a restart reads the kept file first: a replay then aggregates
         exactly what the killed server did, even if the drop has lost the file since (the robot deleted its own copy
-        once the broadcast arrived, a sync tool removed it). The kept file is the one verified, so what is kept is
-        what was accepted, whatever replaced the drop's file meanwhile."""
+        once the broadcast arrived, a sync tool removed it). The link is made under a temporary name, verified, and
+        renamed to the kept name only once it verified: what a restart reads under that name is what was accepted,
+        whatever replaced the drop's file meanwhile, and a file that fails (or kills the server) is never kept."""
         key = self.st.client_key(name)
         kept = self._accepted_dir / f"r{r:04d}" / f"{name}.{path.name}"
-        if kept.exists():
-            try:
-                msg = open_message(kept, key, expect, self.limits, spec=spec)
-                if check is not None:
-                    check(msg)
-                # synced again before this run publishes anything from it: a `serve --once` that kept it may have
-                # exited waiting, before any sync
-                self._unsynced.append(kept)
-                return msg
-            except (Incomplete, Rejected):
-                kept.unlink(missing_ok=True)       # not ours (the state directory was tampered with): read the drop
-        if not os.path.lexists(path):
+        msg = self._read_kept(kept, key, expect, spec, check)
+        if msg is not None or not os.path.lexists(path) or self.book.known(path) is not None:
+            return msg
+        try:
+            before = os.lstat(path)
+            trial = self._trial_copy(path, kept)
+        except FileNotFoundError:
+            return None                            # gone between the look and the link
+        try:
+            msg = self._verify(trial or path, key, expect, spec, check)
+        except Incomplete:
             return None
-        src = path
+        except Rejected as e:
+            self._refuse(name, path, trial or path, before, e.reason)
+            return None
+        finally:
+            if msg is None and trial is not None:
+                trial.unlink(missing_ok=True)
+        if trial is not None:
+            os.replace(trial, kept)                # verified: only now under the name a restart reads
+            self._unsynced.append(kept)
+        return msg
+
+    def _verify(self, path: Path, key, expect: Mapping, spec, check):
+        msg = open_message(path, key, expect, self.limits, spec=spec)
+        if check is not None:
+            check(msg)
+        return msg
+
+    def _read_kept(self, kept: Path, key, expect: Mapping, spec, check):
+        """The message this server accepted earlier (a restart), or None."""
+        if not kept.exists():
+            return None
+        try:
+            msg = self._verify(kept, key, expect, spec, check)
+        except (Incomplete, Rejected):
+            kept.unlink(missing_ok=True)           # not ours (the state directory was tampered with): read the drop
+            return None
+        # synced again before this run publishes anything from it: a `serve --once` that kept it may have exited
+        # waiting, before any sync
+        self._unsynced.append(kept)
+        return msg
+
+    @staticmethod
+    def _trial_copy(path: Path, kept: Path) -> Path | None:
+        """The drop's file hard-linked (copied across file systems) under a trial name beside `kept`
+        (`<kept name>.<hex>.trial`, which a restart never reads), or None when nothing can be kept (e.g. a full disk:
+        the drop's file is verified instead). FileNotFoundError: it is gone."""
+        trial = kept.with_name(f"{kept.name}.{secrets.token_hex(6)}{TRIAL_SUFFIX}")
         try:
             kept.parent.mkdir(parents=True, exist_ok=True)
             try:
-                os.link(path, kept, follow_symlinks=False)
+                os.link(path, trial, follow_symlinks=False)
+            except FileNotFoundError:
+                raise
             except OSError:
-                shutil.copyfile(path, kept, follow_symlinks=False)
-            src = kept
+                shutil.copyfile(path, trial, follow_symlinks=False)
+            return trial
         except FileNotFoundError:
-            return None                            # gone between the look and the link
+            trial.unlink(missing_ok=True)
+            raise
         except OSError:
-            kept.unlink(missing_ok=True)           # e.g. a full disk: verify the drop's file, keep nothing
+            trial.unlink(missing_ok=True)
+            return None
+
+    def _refuse(self, name: str, path: Path, verified: Path, before: os.stat_result, reason: str) -> None:
+        """Quarantine the drop's file at `path`, refused as `verified` (its trial copy, or itself), and remember its
+        bytes; unless it was replaced meanwhile (a sync finishing): the new file is read at the next look."""
         try:
-            msg = open_message(src, key, expect, self.limits, spec=spec)
-            if check is not None:
-                check(msg)
-        except Incomplete:
-            kept.unlink(missing_ok=True)
-            return None
-        except Rejected as e:
-            kept.unlink(missing_ok=True)
-            reason = e.reason
-            self.log(f"quarantined {path.name} of {name}: {reason}")
-            quarantine(self.layout, path, reason)
-            return None
-        if src == kept:
-            self._unsynced.append(kept)
-        return msg
+            now = os.lstat(path)
+        except FileNotFoundError:
+            return
+        if ((now.st_dev, now.st_ino, now.st_size, now.st_mtime_ns)
+                != (before.st_dev, before.st_ino, before.st_size, before.st_mtime_ns)):
+            return
+        got = self.book.key(verified)
+        reason = reason.replace(verified.name, path.name, 1)          # the drop's name, not the trial copy's
+        self.book.put(path, reason, key=got[0] if got else None, say=f"quarantined {path.name} of {name}: {reason}")
 
     def _sync_kept(self) -> None:
         """Make the kept files durable before anything built from them is published (a broadcast, an evaluation): a
@@ -277,9 +335,17 @@ class FileDropTransport(Transport):
 
     def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
         name = self.names[c]
+
+        def check(m) -> None:
+            self.st.check_samples(name, m.body.get("samples"))
+            big = too_large_to_average(m.tensors)
+            if big is not None:
+                raise Rejected(f"tensor {big!r} has values too large to average (its squared norm is beyond float32's "
+                               "range)")
+
         msg = self._take(name, r, self.layout.update_path(name, r, p),
                          {"federation": self.st.federation, "kind": "update", "sender": name, "round": r, "phase": p,
-                          "base": wd}, spec, check=lambda m: self.st.check_samples(name, m.body.get("samples")))
+                          "base": wd}, spec, check=check)
         if msg is None:
             return None
         samples = msg.body["samples"]
@@ -296,9 +362,10 @@ class FileDropTransport(Transport):
         outboxes that are not an update for a phase up to the current one (late updates of closed phases stay where
         they are: they are never read again, and `modfl drop status` lists them as late)."""
         def put_aside(f: Path, reason: str) -> None:
-            # said as it happens, like a rejected update: the operator sees every file the server moves
-            if quarantine(self.layout, f, reason) is not None:
-                self.log(f"quarantined {f.relative_to(self.layout.root).as_posix()}: {reason}")
+            # said as it happens, like a rejected update: the operator sees every file the server moves (and, once,
+            # the same bytes turning up again, which it leaves in place)
+            if self.book.known(f) is None:
+                self.book.put(f, reason, say=f"quarantined {f.relative_to(self.layout.root).as_posix()}: {reason}")
 
         for name in self.layout.listed_clients():
             if name not in self.st.clients:
