@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,9 @@ from modfl.core.transport import ClientNode, PhaseWork
 from modfl.errors import UserError
 from modfl.transports.filedrop.enrolment import Bundle, read_bundle
 from modfl.transports.filedrop.layout import DropLayout
-from modfl.transports.filedrop.message import Incomplete, Rejected, digest, open_message, pack, peek, publish
+from modfl.transports.filedrop.faults import Backoff, transient_os_error
+from modfl.transports.filedrop.message import (Incomplete, Rejected, digest, non_finite, open_message, pack, peek,
+                                               publish, too_large_to_average)
 from modfl.transports.filedrop.names import SERVER
 from modfl.transports.filedrop.server import read_config
 
@@ -220,6 +221,7 @@ class _Step:
         # not overwrite stays local), also when this is a redo after a kill
         reply = self.node().work(w)
         sent = self.sent_path(tag)
+        self.refuse_unusable(r, p, reply.update, sent)
         upd = _kept_update(sent, work.digest)
         if upd is None:
             metrics = {k: float(v) for k, v in reply.metrics.items() if v == v}
@@ -235,6 +237,22 @@ class _Step:
         self.report["trained"].append(tag)
         self.log(f"{self.me}: trained round {r} phase {p} ({work.phase_name}), update published")
 
+    def refuse_unusable(self, r: int, p: int, update, sent: Path) -> None:
+        """Stop the step (one line, exit 2) when the trained update holds NaN or Inf, or values too large to average:
+        the server would quarantine it, and a re-sent copy again at every poll. Checked before anything is signed, kept
+        or recorded, so a step run again trains to the same values and stops at the same place."""
+        bad = non_finite(update)
+        what = "is not finite (tensor {!r} has NaN or Inf" if bad is not None else \
+            "has values too large to average (tensor {!r}"
+        bad = bad if bad is not None else too_large_to_average(update)
+        if bad is None:
+            return
+        sent.unlink(missing_ok=True)
+        raise UserError(f"{self.me}: round {r} phase {p}: the trained update {what.format(bad)}: training diverged, "
+                        "most likely from the model the server sent); not publishing it. Look at the federation's "
+                        "last accepted updates; the phase can close without this robot (modfl drop serve --deadline S "
+                        "--quorum Q), and its next step then catches up")
+
     def broadcast(self, r: int, p: int, tag: str) -> bool:
         """Apply the broadcast that closes phase (r, p) if it names this client; False: wait (the update is
         published again if the drop lost it)."""
@@ -243,9 +261,7 @@ class _Step:
             bc = open_message(bpath, self.bundle.server_key, {"federation": self.fed, "kind": "broadcast",
                                                               "sender": SERVER, "round": r, "phase": p, "base": None})
         except Incomplete:
-            sent = self.sent_path(tag)
-            if sent.exists() and _publish_update(self.layout, self.me, r, p, sent.read_bytes()):
-                self.log(f"{self.me}: published round {r} phase {p}'s update again (it was missing from the drop)")
+            self.republish(r, p, tag)
             self.report["waiting"] = f"the end of round {r} phase {p}"
             return False
         except Rejected as e:
@@ -256,6 +272,27 @@ class _Step:
         self.mark(f"{tag}:broadcast")
         self.sent_path(tag).unlink(missing_ok=True)
         return True
+
+    def republish(self, r: int, p: int, tag: str) -> None:
+        """Publish the kept update again where the drop lacks exactly it (lost by the sync, deleted, quarantined because
+        it arrived damaged), once it still verifies as this client's: a copy the server would refuse anyway (written by
+        an older modfl, say, with non-finite values) is removed and the step stops, instead of sending it every poll."""
+        sent = self.sent_path(tag)
+        if not sent.exists():
+            return
+        data = sent.read_bytes()
+        upath = self.layout.update_path(self.me, r, p)
+        if upath.exists() and upath.read_bytes() == data:
+            return
+        try:
+            open_message(sent, self.bundle.public_key, {"federation": self.fed, "kind": "update", "sender": self.me,
+                                                        "round": r, "phase": p, "base": None})
+        except (Incomplete, Rejected) as e:
+            sent.unlink(missing_ok=True)
+            raise UserError(f"{sent}: this robot's kept update for round {r} phase {p} is refused "
+                            f"({e.reason if isinstance(e, Rejected) else e}); removed it, not publishing it again")
+        if _publish_update(self.layout, self.me, r, p, data):
+            self.log(f"{self.me}: published round {r} phase {p}'s update again (it was missing from the drop)")
 
 
 def _client_events(layout: DropLayout) -> list[tuple[int, int]]:
@@ -339,14 +376,28 @@ def _publish_update(layout: DropLayout, me: str, r: int, p: int, data: bytes) ->
 
 
 def watch(bundle_dir: Path, drop: Path, state_dir: Path, data: ClientData, device: str = "cpu",
-          poll_s: float = 10.0, log=print) -> None:
+          poll_s: float = 10.0, log=print, backoff: Backoff | None = None) -> None:
+    """Run a step every `poll_s` seconds (at once again after a step that did something). A transient I/O error (a
+    full disk, a read-only folder for a while: `faults.TRANSIENT_ERRNOS`) is waited out with `backoff`, one line per
+    retry: the step is idempotent and resumes from the state file, so what was saved is kept. Any other error ends
+    the loop (a user error in one line, exit 2)."""
+    backoff = backoff or Backoff(log)
+    said = None
     while True:
         try:
             report = client_step(bundle_dir, drop, state_dir, data, device, log)
         except Incomplete as e:
             # the federation's configuration has not reached this robot yet: normal for a robot started first
-            log(f"waiting: {e}")
-            time.sleep(poll_s)
+            if str(e) != said:
+                log(f"waiting: {e}")
+                said = str(e)
+            backoff.sleep(poll_s)
             continue
+        except OSError as e:
+            if transient_os_error(e) is None:
+                raise
+            backoff.wait(e, f"{bundle_dir}: the step could not write")
+            continue
+        backoff.reset()
         if not report["trained"] and not report["applied"] and not report["skipped"]:
-            time.sleep(poll_s)
+            backoff.sleep(poll_s)
