@@ -253,6 +253,8 @@ class QuarantineBook:
                                                     if k in ("max_files", "max_bytes") and isinstance(v, int)})
         self._keys: dict[tuple, str] = {}
         self._told: set[tuple] = set()
+        if limits is not None and stored != {"max_files": limits.max_files, "max_bytes": limits.max_bytes}:
+            self._save()            # limits given now apply to later starts and to status, too
 
     def _load(self) -> dict:
         try:
