@@ -12,8 +12,10 @@ import json
 import os
 import pickle
 import shutil
+import signal
 import struct
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -41,7 +43,7 @@ def modfl(*args, env: dict | None = None, timeout: float = 900) -> subprocess.Co
     # 900 s: on the shared 2-core machine at load ~6 one `modfl train --transport filedrop` of the toy (4 client
     # processes, each importing torch from a contended disk) took over 300 s
     # wide columns: rich wraps tables at 80 in a pipe, which would split the cells the tests read
-    e = {k: v for k, v in os.environ.items() if k != "MODFL_DROP_KILL"}
+    e = {k: v for k, v in os.environ.items() if k not in ("MODFL_DROP_KILL", "MODFL_DROP_FAIL")}
     e.update(COLUMNS="250", **(env or {}))
     return subprocess.run([MODFL, *map(str, args)], capture_output=True, text=True, timeout=timeout, env=e)
 
@@ -99,14 +101,17 @@ class DropFed:
         for name, n in self.samples.items():
             ok(modfl("drop", "enroll", self.home, name, "--samples", n))
 
-    def serve(self, *flags, kill: str | None = None) -> subprocess.CompletedProcess:
+    def serve(self, *flags, kill: str | None = None, env: dict | None = None) -> subprocess.CompletedProcess:
         return modfl("drop", "serve", self.home, "--once", *flags,
-                     env={"MODFL_DROP_KILL": kill} if kill else None)
+                     env=dict(env or {}, **({"MODFL_DROP_KILL": kill} if kill else {})))
 
-    def client(self, name: str, kill: str | None = None, drop: Path | None = None) -> subprocess.CompletedProcess:
-        return modfl("drop", "client", self.home / "bundles" / name, "--drop", drop or self.drop,
-                     "--shard", f"{self.names.index(name)}/{len(self.names)}",
-                     env={"MODFL_DROP_KILL": kill} if kill else None)
+    def client(self, name: str, kill: str | None = None, drop: Path | None = None,
+               env: dict | None = None) -> subprocess.CompletedProcess:
+        return modfl(*self.client_args(name, drop), env=dict(env or {}, **({"MODFL_DROP_KILL": kill} if kill else {})))
+
+    def client_args(self, name: str, drop: Path | None = None) -> list:
+        return ["drop", "client", self.home / "bundles" / name, "--drop", drop or self.drop,
+                "--shard", f"{self.names.index(name)}/{len(self.names)}"]
 
     def status(self) -> str:
         return ok(modfl("drop", "status", self.home))
@@ -121,6 +126,33 @@ class DropFed:
     @property
     def run(self) -> Path:
         return self.home / "run"
+
+
+def start(*args, env: dict | None = None) -> subprocess.Popen:
+    """A long-running `modfl` (serve without --once, client --watch), its output in text pipes."""
+    e = {k: v for k, v in os.environ.items() if k not in ("MODFL_DROP_KILL", "MODFL_DROP_FAIL")}
+    e.update(COLUMNS="250", **(env or {}))
+    return subprocess.Popen([MODFL, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=e)
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Until `path` exists; fails at once with the output when `proc` has ended instead."""
+    end = time.monotonic() + timeout
+    while not path.exists():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"exited {proc.returncode} before {path.name} appeared\n{out}\n{err}")
+        assert time.monotonic() < end, f"{path} did not appear in {timeout} s"
+        time.sleep(0.1)
+
+
+def one_line_error(res: subprocess.CompletedProcess, *wanted: str) -> str:
+    assert res.returncode == 2, f"exit {res.returncode}\n{res.stdout}\n{res.stderr}"
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    for w in wanted:
+        assert w in lines[0], lines[0]
+    return lines[0]
 
 
 def temporaries(folder: Path) -> list[str]:
@@ -504,3 +536,149 @@ def test_a_stray_file_is_reported_and_a_client_at_another_federations_drop_is_to
     fed_a, fed_b = read_bundle(a.home / "bundles" / "c0").federation, read_bundle(b.home / "bundles" / "c0").federation
     assert f"this drop belongs to federation '{fed_b}', the bundle to '{fed_a}'" in res.stderr
     assert not (a.home / "bundles" / "c0" / "state" / "client_state.safetensors").exists()
+
+
+# -- availability: nothing a drop writer or an enrolled robot does stops the server (issue 28, items 1-3) ----------------
+
+def _bomb() -> bytes:
+    """Issue 28 item 1, exactly: a 2 KB file whose safetensors header is `{"__metadata__":` + 1,100 nested `[` ... `]`
+    + `}`."""
+    raw = b'{"__metadata__":' + b"[" * 1100 + b"]" * 1100 + b"}"
+    raw += b" " * (-(8 + len(raw)) % 8)
+    return len(raw).to_bytes(8, "little") + raw
+
+
+def test_a_nested_header_is_quarantined_never_kept_and_robots_refuse_it_in_one_line(tmp_path):
+    """It killed `modfl drop serve` with a RecursionError traceback, after the file had been hard-linked into
+    state/accepted, so every restart died again; as a configuration or work file it gave robots a traceback."""
+    fed = DropFed(tmp_path)
+    ok(fed.serve())
+    fed.update("c0", 0).write_bytes(_bomb())
+    # what the earlier server left behind: the file kept under the name a restart reads first, and a trial copy
+    accepted = fed.home / "state" / "accepted" / "r0000"
+    accepted.mkdir(parents=True)
+    (accepted / "c1.r0000-p0.update.safetensors").write_bytes(_bomb())
+    (accepted / "c0.r0000-p0.update.safetensors.0123456789ab.trial").write_bytes(_bomb())
+    res = fed.serve()
+    assert "round 0 phase 0: waiting for c0, c1" in ok(res) and "Traceback" not in res.stderr, res.stderr
+    reason = fed.quarantined()["clients/c0/outbox/r0000-p0.update.safetensors"]
+    assert "nests deeper than 3 levels" in reason and "refused before parsing it" in reason
+    assert f"quarantined r0000-p0.update.safetensors of c0: {reason}" in res.stderr
+    assert [f for f in accepted.iterdir()] == [], "nothing unverified is kept in the server's state"
+    assert "waiting for c0, c1" in ok(fed.serve()) and len(list_quarantine(fed.layout)) == 1      # a restart: fine
+    # robots: the same header as the federation's configuration, then as the work file
+    for path, wanted in ((fed.drop / "config.safetensors", "not the configuration of this bundle's server"),
+                         (fed.layout.work_path(0, 0), "not training on it")):
+        good = path.read_bytes()
+        path.write_bytes(_bomb())
+        one_line_error(fed.client("c0"), "nests deeper than 3 levels", wanted)
+        path.write_bytes(good)
+    # and the federation goes on: the robots' real updates, at the place the bomb was, are accepted
+    ok(fed.client("c0"))
+    ok(fed.client("c1"))
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())
+
+
+def _signed_update(fed: DropFed, name: str, r: int, tensors: dict) -> bytes:
+    return pack("update", tensors, {"federation": read_bundle(fed.home / "bundles" / name).federation, "round": r,
+                                    "phase": 0, "phase_name": "full", "sender": name,
+                                    "base": digest(fed.layout.work_path(r, 0).read_bytes()),
+                                    "body": {"samples": 24, "seconds": 0.0, "metrics": {}}},
+                read_bundle(fed.home / "bundles" / name).key)
+
+
+@pytest.mark.slow
+def test_a_poisoned_model_stops_robots_from_publishing_and_the_quarantine_stays_bounded(tmp_path):
+    """One finite update, scaled up and signed with a robot's own key, is accepted (authentication is not validation);
+    the honest robots' next updates were then non-finite, quarantined, and re-published from the kept copy at every
+    poll (13 copies in 35 s): the phase never closed and the quarantine grew without bound."""
+    fed = DropFed(tmp_path)
+    ok(fed.serve())
+    ok(fed.client("c0"))
+    ok(fed.client("c1"))
+    # x1e6 was enough for the issue's EconomicGrasp; the toy needs x1e15 to diverge (and stays averageable)
+    up = fed.update("c0", 0)
+    scaled = {k: v * 1e15 if v.is_floating_point() else v for k, v in st_load(up.read_bytes()).items()}
+    up.write_bytes(_signed_update(fed, "c0", 0, scaled))
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())
+    # a single step: one line, exit 2, nothing published, signed or kept
+    one_line_error(fed.client("c0"), "c0: round 1 phase 0: the trained update is not finite", "not publishing it")
+    assert not fed.update("c0", 1).exists()
+    assert not (fed.home / "bundles" / "c0" / "state" / "sent" / "r0001-p0.update.safetensors").exists()
+    # a watching robot stops the same way instead of re-publishing at every poll
+    one_line_error(modfl(*fed.client_args("c1"), "--watch", "--poll", "0.2", timeout=600), "not publishing it")
+    assert not fed.update("c1", 1).exists() and list_quarantine(fed.layout) == []
+    # a robot of an older modfl publishes such an update anyway, and its kept copy again once it is quarantined: the
+    # server quarantines it once, then leaves the same bytes where they are; other files keep arriving (junk)
+    nan = _signed_update(fed, "c1", 1, {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+                                         for k, v in scaled.items()})
+    fed.update("c1", 1).write_bytes(nan)
+    for i in range(2):
+        (fed.layout.outbox("c0") / f"junk{i}.txt").write_text(f"junk {i}")
+    res = fed.serve("--quarantine-files", "3")
+    assert "waiting for c0, c1" in ok(res) and len(list_quarantine(fed.layout)) == 3, res.stderr
+    assert "non-finite values" in fed.quarantined()["clients/c1/outbox/r0001-p0.update.safetensors"]
+    fed.update("c1", 1).write_bytes(nan)
+    for i in range(2, 4):
+        (fed.layout.outbox("c0") / f"junk{i}.txt").write_text(f"junk {i}")
+    res = fed.serve("--quarantine-files", "3")
+    ok(res)
+    assert ("clients/c1/outbox/r0001-p0.update.safetensors: the same bytes as "
+            "quarantine/clients__c1__outbox__r0001-p0.update.safetensors") in res.stderr, res.stderr
+    assert "left in place, not quarantined again" in res.stderr and fed.update("c1", 1).read_bytes() == nan
+    assert res.stderr.count("quarantine over its limits (3 files, 1000 MB): removed the 1 oldest") == 2, res.stderr
+    assert "(c1.r0001" not in res.stderr, "reasons name the drop's file, not the server's trial copy"
+    assert sorted(fed.quarantined()) == [f"clients/c0/outbox/junk{i}.txt" for i in (1, 2, 3)]
+    status = fed.status()
+    row = next(ln for ln in status.splitlines() if "│ 1 " in ln and "full" in ln)
+    assert "refused (quarantined before)" in row, row
+    assert ("quarantine: 3 file(s), 0.0 MB; limits 3 files, 1000 MB (modfl drop serve --quarantine-files / "
+            "--quarantine-mb); 2 oldest removed to stay within them") in status, status
+    assert "1 repeat(s) of quarantined bytes left in place, not quarantined again" in status
+
+
+@pytest.mark.slow
+def test_serve_waits_out_a_transient_write_error_and_loses_nothing(tmp_path, memory_run):
+    """`modfl drop serve` exited on a transient write error (an immutable folder for a moment)."""
+    fed = DropFed(tmp_path)
+    # --once: the one-line error and exit 2, as before
+    one_line_error(fed.serve(env={"MODFL_DROP_FAIL": "EROFS:1:write:*/work.safetensors"}), "Read-only file system")
+    # the service: round 0's broadcast cannot be written, twice; it waits, says so once per retry, and goes on
+    proc = start("drop", "serve", fed.home, "--poll", "0.2",
+                 env={"MODFL_DROP_FAIL": "EPERM:2:write:*/rounds/r0000/p0/broadcast.safetensors"})
+    try:
+        for r in range(2):
+            wait_for(fed.layout.work_path(r, 0), proc)
+            ok(fed.client("c0"))
+            ok(fed.client("c1"))
+        out, err = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "federation finished: 2 rounds" in out, f"{out}\n{err}"
+    retries = [ln for ln in err.splitlines() if "retrying" in ln]
+    assert len(retries) == 2, err
+    assert retries[0].startswith("the server could not write: ") and "broadcast.safetensors: Operation not permitted; " \
+        "retrying in 1 s (retry 1; nothing saved is lost)" in retries[0], retries[0]
+    assert "retrying in 2 s (retry 2;" in retries[1]
+    assert_same_run(fed.run, memory_run("fedavg"))        # nothing lost, nothing counted twice
+
+
+def test_a_watching_robot_waits_out_a_full_disk_and_a_single_step_exits_in_one_line(tmp_path):
+    """Robots exited on a full disk, where `client --watch` should wait and retry."""
+    fed = DropFed(tmp_path)
+    ok(fed.serve())
+    full = {"MODFL_DROP_FAIL": "ENOSPC:2:write:*/outbox/*"}
+    one_line_error(fed.client("c0", env=full), "No space left on device")
+    assert not fed.update("c0", 0).exists()
+    proc = start(*fed.client_args("c1"), "--watch", "--poll", "0.2", env=full)
+    try:
+        wait_for(fed.update("c1", 0), proc)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    retries = [ln for ln in out.splitlines() if "retrying" in ln]
+    assert len(retries) == 2 and "No space left on device; retrying in 1 s (retry 1;" in retries[0], out
+    assert "retrying in 2 s (retry 2;" in retries[1] and "update published" in out
+    ok(fed.client("c0"))                                 # the step again, the disk freed: its kept update goes out
+    assert "round 1 phase 0: waiting for c0, c1" in ok(fed.serve())

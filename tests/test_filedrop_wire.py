@@ -661,3 +661,180 @@ def test_quarantine_moves_with_reason_never_overwrites_and_is_idempotent(tmp_pat
     link.symlink_to(secret)
     q3 = quarantine(lay, link, "symbolic link")
     assert q3.is_symlink() and not os.path.lexists(link) and secret.read_text() == "keep"
+
+
+# -- availability (issue 28, items 1-3) ------------------------------------------------------------------------------------
+def _bomb_header(depth: int = 1100) -> bytes:
+    """The issue's file: a safetensors header `{"__metadata__":` + 1,100 nested `[` ... `]` + `}` (~2 KB)."""
+    raw = b'{"__metadata__":' + b"[" * depth + b"]" * depth + b"}"
+    raw += b" " * (-(8 + len(raw)) % 8)
+    return len(raw).to_bytes(8, "little") + raw
+
+
+def test_deeply_nested_headers_are_rejected_before_parsing(tmp_path, c1_key):
+    """Issue 28 item 1: json.loads raised RecursionError (a crash, not a reason) on this header."""
+    p = tmp_path / "r0003-p1.update.safetensors"
+    p.write_bytes(_bomb_header())
+    for read in (lambda: open_message(p, c1_key.public_key(), _expect()), lambda: peek(p)):
+        tracemalloc.start()
+        try:
+            with pytest.raises(Rejected, match="nests deeper than 3 levels") as ei:
+                read()
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        _one_line(ei.value)
+        assert peak < 1 << 20, peak
+    # every depth a bomb may take, and the brackets hidden in strings that are not nesting at all
+    from modfl.transports.filedrop.message import MAX_HEADER_DEPTH, nesting_within
+    assert nesting_within(b'{"a":{"b":[1,2]},"c":"[[[[{{{{"}', MAX_HEADER_DEPTH) is True
+    assert nesting_within(b'{"a":{"b":[[1]]}}', MAX_HEADER_DEPTH) is False
+    assert nesting_within(b'{"a":"\\"[[[[\\\\"}', MAX_HEADER_DEPTH) is True
+    assert nesting_within(b'{"a":[}', MAX_HEADER_DEPTH) is None and nesting_within(b'{"a', 3) is None
+    for depth in (4, 50, 1_000_000):
+        p.write_bytes(_bomb_header(depth))
+        with pytest.raises(Rejected, match="nests deeper"):
+            peek(p)
+
+
+def test_metadata_must_be_a_flat_map_of_strings_before_parsing(tmp_path, c1_key):
+    p = tmp_path / "u.safetensors"
+    for meta in (b'{"a":["b"]}', b'{"a":{"b":"c"}}', b'{"a":1}', b'"x"', b'[]'):
+        raw = b'{"__metadata__":' + meta + b"}"
+        p.write_bytes(len(raw).to_bytes(8, "little") + raw)
+        with pytest.raises(Rejected, match="not a flat map of strings to strings"):
+            peek(p)
+    raw = b'{"__metadata__":{"a":"b","c":"d\\"}"}}'
+    p.write_bytes(len(raw).to_bytes(8, "little") + raw)
+    with pytest.raises(Rejected, match="metadata fields wrong"):     # flat: parsed, then refused for its fields
+        peek(p)
+
+
+def test_a_signed_body_nested_too_deep_is_a_reason_not_a_crash(tmp_path, c1_key):
+    """An enrolled client signs whatever body it likes; the server parses it after the signature verifies."""
+    deep = '{"a":' * 1100 + "1" + "}" * 1100
+    data = _resigned(pack("update", _tensors(), _fields(), c1_key), c1_key, body=deep)
+    p = tmp_path / "u.safetensors"
+    p.write_bytes(data)
+    with pytest.raises(Rejected, match="nests deeper than 32 levels"):
+        open_message(p, c1_key.public_key(), _expect())
+    from modfl.transports.filedrop.message import body_of
+    with pytest.raises(Rejected, match="nests deeper"):
+        body_of(peek(p))                                  # what modfl drop status reads, unverified
+
+
+def test_a_hostile_reason_record_does_not_stop_the_listing(tmp_path):
+    lay = DropLayout(tmp_path / "drop")
+    lay.create()
+    (lay.quarantine_dir / "x.reason.json").write_text("[" * 100_000 + "]" * 100_000)
+    (lay.quarantine_dir / "y.reason.json").write_text(json.dumps({"reason": "r" * 200_000}))
+    got = {e.name: e.reason for e in list_quarantine(lay)}
+    assert got == {"x": "(reason record unreadable)", "y": "(reason record unreadable)"}
+
+
+def test_non_finite_and_unaveragable_tensors_are_found_by_name():
+    from modfl.transports.filedrop.message import non_finite, too_large_to_average
+    t = _tensors()
+    assert non_finite(t) is None and too_large_to_average(t) is None
+    t["head.bias"][1] = float("nan")
+    assert non_finite(t) == "head.bias"
+    big = {"a": torch.full((100,), 1e17), "w": torch.full((100, 100), 1e18), "x": torch.full((2,), 3e38)}
+    assert non_finite(big) is None and too_large_to_average(big) == "w"     # 1e4 * 1e36 > float32 max / 4
+    assert too_large_to_average({"a": big["a"], "i": torch.tensor([2 ** 62])}) is None
+    assert too_large_to_average({"h": torch.full((3,), 60000.0, dtype=torch.float16)}) is None
+
+
+def test_the_quarantine_is_trimmed_oldest_first_to_its_limits(tmp_path):
+    from modfl.transports.filedrop.quarantine import QuarantineLimits, trim_quarantine
+    lay = DropLayout(tmp_path / "drop")
+    lay.create(["c1"])
+    names = []
+    for i in range(5):
+        f = lay.outbox("c1") / f"junk{i}.bin"
+        f.write_bytes(b"x" * 100 * (i + 1))
+        names.append(quarantine(lay, f, f"junk {i}").name)
+    removed = trim_quarantine(lay, QuarantineLimits(max_files=3, max_bytes=10_000))
+    assert [e.name for e, _ in removed] == names[:2] and [n for _, n in removed] == [100, 200]
+    assert [e.name for e in list_quarantine(lay)] == names[2:]
+    removed = trim_quarantine(lay, QuarantineLimits(max_files=3, max_bytes=900))     # 300 + 400 + 500 bytes held
+    assert [e.name for e, _ in removed] == names[2:3]
+    assert sorted(os.listdir(lay.quarantine_dir)) == sorted(n + s for n in names[3:] for s in ("", ".reason.json"))
+    assert trim_quarantine(lay, QuarantineLimits()) == []
+
+
+def test_the_same_bytes_at_the_same_place_are_not_quarantined_twice(tmp_path):
+    from modfl.transports.filedrop.quarantine import QuarantineBook, QuarantineLimits
+    lay = DropLayout(tmp_path / "drop")
+    lay.create(["c1", "c2"])
+    logs: list[str] = []
+    book = QuarantineBook(tmp_path / "state", lay, QuarantineLimits(max_files=2), logs.append)
+    upd = lay.update_path("c1", 0, 0)
+    upd.write_bytes(b"refused bytes")
+    assert book.known(upd) is None and book.put(upd, "non-finite values") is not None
+    upd.write_bytes(b"refused bytes")                          # the robot publishes its kept copy again
+    assert book.known(upd)["reason"] == "non-finite values"
+    assert book.known(upd) is not None and len(logs) == 1 and "left in place, not quarantined again" in logs[0]
+    other = lay.update_path("c2", 0, 0)                      # the same bytes elsewhere are another matter
+    other.write_bytes(b"refused bytes")
+    assert book.known(other) is None
+    upd.write_bytes(b"other bytes")                            # and other bytes at that place too
+    assert book.known(upd) is None
+    # remembered by the server's state, across restarts; the limits too
+    again = QuarantineBook(tmp_path / "state", lay)
+    upd.write_bytes(b"refused bytes")
+    assert again.known(upd, note=False) is not None and again.limits.max_files == 2
+    for i in range(3):
+        f = lay.outbox("c1") / f"junk{i}"
+        f.write_bytes(b"j")
+        again.put(f, "junk")
+    assert len(list_quarantine(lay)) == 2
+    line = QuarantineBook(tmp_path / "state", lay).status_line(list_quarantine(lay))
+    assert "limits 2 files" in line and "2 oldest removed" in line and "1 repeat(s)" in line, line
+
+
+def test_backoff_doubles_up_to_its_cap_and_says_each_retry():
+    import errno
+    from modfl.transports.filedrop.faults import Backoff, transient_os_error
+    logs, slept, now = [], [], [0.0]
+    b = Backoff(logs.append, first_s=1, cap_s=5, sleep=slept.append, clock=lambda: now[0])
+    e = OSError(errno.ENOSPC, "No space left on device", "/drop/x")
+    for _ in range(5):
+        b.wait(e, "writing")
+    assert slept == [1, 2, 4, 5, 5] and len(logs) == 5
+    assert logs[0] == "writing: /drop/x: No space left on device; retrying in 1 s (retry 1; nothing saved is lost)"
+    now[0] = 100.0                                         # long after: starts again from the first wait
+    b.wait(e, "writing")
+    assert slept[-1] == 1
+    assert transient_os_error(e) is e and transient_os_error(OSError(errno.ENOTDIR, "x")) is None
+    wrapped = UserError("cannot write")
+    wrapped.__cause__ = OSError(errno.EROFS, "Read-only file system")
+    assert transient_os_error(wrapped) is wrapped.__cause__ and transient_os_error(ValueError()) is None
+
+
+def test_a_watching_client_waits_out_transient_errors_and_stops_on_others(tmp_path, monkeypatch):
+    import errno
+    from modfl.transports.filedrop import client as cl
+    from modfl.transports.filedrop.faults import Backoff
+    calls, logs, slept = [], [], []
+    results = [OSError(errno.ENOSPC, "No space left on device", "/robot/state"),
+               OSError(errno.EROFS, "Read-only file system", "/drop/clients/c1/outbox"),
+               {"trained": ["r0000-p0"], "applied": [], "skipped": []},
+               OSError(errno.ENOTDIR, "Not a directory", "/drop")]
+
+    def step(*a, **k):
+        calls.append(1)
+        r = results[len(calls) - 1]
+        if isinstance(r, BaseException):
+            raise r
+        return r
+
+    monkeypatch.setattr(cl, "client_step", step)
+    with pytest.raises(NotADirectoryError):
+        cl.watch(Path("b"), Path("d"), Path("s"), cl.ClientData(shard=(0, 1)), poll_s=7, log=logs.append,
+                 backoff=Backoff(logs.append, sleep=slept.append))
+    assert len(calls) == 4 and slept == [1, 2]                # one wait per retry; a step that worked: no wait
+    assert [ln.split(": ", 1)[1] for ln in logs] == [
+        "the step could not write: /robot/state: No space left on device; retrying in 1 s (retry 1; nothing saved "
+        "is lost)",
+        "the step could not write: /drop/clients/c1/outbox: Read-only file system; retrying in 2 s (retry 2; "
+        "nothing saved is lost)"]
