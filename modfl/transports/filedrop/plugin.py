@@ -18,7 +18,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from modfl.core.params import Param
 from modfl.core.plugins import REMOTE, SPAWNS, TransportSpec
@@ -94,12 +94,14 @@ class DropLink:
     config: dict
     once: bool = False
     log: Callable[[str], None] | None = None
+    quarantine: Any = None          # the quarantine's limits (QuarantineLimits), None: the home's last or defaults
 
 
 def _serve(context, link: DropLink, deadline_s: float = 0.0, quorum: int = 0, poll_s: float = 5.0):
     publish_config(link.layout, link.state, link.config, link.names)
     return FileDropTransport(link.layout, link.state, link.names, context.global_state, deadline_s=deadline_s or None,
-                             quorum=quorum or None, poll_s=poll_s, once=link.once, log=link.log)
+                             quorum=quorum or None, poll_s=poll_s, once=link.once, log=link.log,
+                             quarantine=link.quarantine)
 
 
 PLUGIN = TransportSpec(
