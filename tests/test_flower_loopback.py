@@ -32,7 +32,9 @@ def test_loopback_deployment_with_tls_and_node_auth_equals_memory_engine(tmp_pat
     for i in range(2):
         assert (work / "nodes" / f"node{i}" / "flower_client_state.safetensors").exists()
     cfg = load_toml(run_dir / "config.toml")
+    # the same run on the memory engine: the deployment's [transport] options (wait_nodes_s, ...) are its own
     cfg["run"].update(out=str(tmp_path / "mem"), transport="memory")
+    cfg["transport"] = {}
     mem = Path(modfl.train(cfg)["run_dir"])
     a, b = load_file(str(run_dir / "final.safetensors")), load_file(str(mem / "final.safetensors"))
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)

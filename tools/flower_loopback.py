@@ -116,7 +116,7 @@ def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path
     if key is not None:
         raise SystemExit(f"[loopback] option --{key} has no value")
     # resolved for the memory transport (no [transport] options), so the run's config.toml also re-runs in memory;
-    # the ServerApp records transport = "flower" in [run]
+    # the ServerApp records transport = "flower-deployment" in [run] and its options in [transport]
     cfg = resolve_config(flags, extra, None)
     path.write_text(dump_toml(cfg))
 

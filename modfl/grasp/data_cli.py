@@ -48,14 +48,12 @@ def check(
 @app.command("synth")
 def synth(
     out: Path = typer.Option(..., "--out", help="empty folder to write the root into"),
-    scenes: Optional[int] = typer.Option(None, "--scenes", min=1, max=100,
-                                         help="train scenes (ids 0..N-1, at most 100)"),
-    views: Optional[int] = typer.Option(None, "--views", min=1, help="camera views (frames) per scene"),
+    scenes: Optional[int] = typer.Option(None, "--scenes", help="train scenes (ids 0..N-1, at most 100)"),
+    views: Optional[int] = typer.Option(None, "--views", help="camera views (frames) per scene"),
     seed: int = typer.Option(0, "--seed", help="generator seed; same seed, same bytes"),
     preset: str = typer.Option("default", "--preset", help="ci, default or benchmark"),
-    test_scenes: Optional[int] = typer.Option(None, "--test-scenes", min=0,
-                                              help="scenes per test split (seen/similar/novel)"),
-    procs: int = typer.Option(2, "--procs", min=1, max=256, help="worker processes"),
+    test_scenes: Optional[int] = typer.Option(None, "--test-scenes", help="scenes per test split (seen/similar/novel)"),
+    procs: int = typer.Option(2, "--procs", help="worker processes"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
     """Generate a synthetic GraspNet-1B-format root (object library, scenes, labels)."""
@@ -65,6 +63,12 @@ def synth(
 
     if out.exists() and not out.is_dir():
         raise DataError(f"--out {out}: exists and is not a folder; give an empty or new folder")
+    # refused before anything is written: 0 scenes or views would spend a minute on the object library for nothing
+    for flag, value in (("--scenes", scenes), ("--views", views)):
+        if value is not None and value < 1:
+            raise DataError(f"{flag} {value}: a root needs at least one (train scenes 1..100, views >= 1)")
+    if not 1 <= procs <= 256:
+        raise DataError(f"--procs {procs}: give 1..256 worker processes")
     from modfl.core.checks import check_writable_dir
     check_writable_dir(out, "--out")
     p = preset_params(preset, train_scenes=scenes, views=views, seed=seed, test_scenes=test_scenes)

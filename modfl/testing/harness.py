@@ -46,7 +46,7 @@ def build_federation(model: nn.Module, task: Task, strategy: Strategy, rounds: i
     global_state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
     runners = [ClientRunner(c, task.client_dataset(c), task.collate, task.batch_size, model, partition,
                             global_state, seed, lr=lr) for c in range(task.num_clients)]
-    transport = plugins.load("transports", "memory").factory(runners)
+    transport = plugins.load("transports", "memory").factory(runners, None)   # in-process: factory(nodes, context)
     if run_dir is not None:
         (Path(run_dir) / "checkpoints").mkdir(parents=True, exist_ok=True)
     return Federation(model=model, task=task, strategy=strategy, transport=transport, partition=partition,
