@@ -10,6 +10,7 @@ import torch
 from modfl.errors import UserError
 from modfl.grasp import GraspPredictor, Observation, PredictOptions, predict
 from modfl.grasp.nms import grasp_nms
+from predictutil import model, predictor  # noqa: E402,F401  (shared fixtures)
 
 pytest.importorskip("open3d")
 
@@ -36,19 +37,6 @@ def frame(root, scene_id, ann_id):
     T = load_npy(cam / "cam0_wrt_table.npy") @ load_npy(cam / "camera_poses.npy")[ann_id]
     _, keep = frame_cloud(depth, seg, meta["K"], meta["factor_depth"], T)
     return depth, meta["K"], meta["factor_depth"], keep
-
-
-@pytest.fixture(scope="module")
-def model():
-    from modfl.models.economicgrasp import build_model
-
-    torch.manual_seed(0)
-    return build_model("tiny", num_points=1024, num_seeds=64).eval()
-
-
-@pytest.fixture(scope="module")
-def predictor(model):
-    return GraspPredictor(model, options=PredictOptions(collision_thresh=0, top_k=0))
 
 
 def test_depth_path_equals_the_reader(root, predictor, model):

@@ -25,6 +25,7 @@ import torch
 from modfl.errors import UserError
 from modfl.grasp import GraspPredictor, Observation, PredictOptions, predict
 from modfl.grasp.observation import ImplausibleInputError, as_intrinsics, depth_from_ros_image, parse_intrinsics
+from predictutil import model, predictor  # noqa: E402,F401  (shared fixtures)
 
 MODFL = str(Path(sys.executable).parent / "modfl")
 DOC = Path(__file__).resolve().parents[1] / "docs" / "robot.md"
@@ -37,19 +38,6 @@ def tabletop_mm() -> np.ndarray:
     d[30:60, 60:100] = 620               # a box 8 cm tall
     d[:5] = 0                            # a band without depth
     return d
-
-
-@pytest.fixture(scope="module")
-def model():
-    from modfl.models.economicgrasp import build_model
-
-    torch.manual_seed(0)
-    return build_model("tiny", num_points=1024, num_seeds=64).eval()
-
-
-@pytest.fixture(scope="module")
-def predictor(model):
-    return GraspPredictor(model, options=PredictOptions(collision_thresh=0, top_k=0))
 
 
 @pytest.fixture(scope="module")
