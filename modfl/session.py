@@ -109,7 +109,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
     trspec = plugins.load("transports", run["transport"])  # unknown or broken: one line listing the known ones
     sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
-    given = {sec: {k: v for k, v in base[sec].items() if k not in ("name", "preset")} for sec in sections}
+    given = {sec: knobs(base[sec]) for sec in sections}
     if flags.get("transport") and flags["transport"] != base["run"].get("transport", flags["transport"]):
         # the file's [transport] options belong to the transport it named; another one starts from its own defaults
         given["transport"] = {}
