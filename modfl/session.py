@@ -28,19 +28,20 @@ import torch
 
 from modfl.core import plugins
 from modfl.core.checks import check_device, check_writable_dir
+from modfl.core.codecspec import parse_codecs
 from modfl.core.federation import Federation, Hooks
 from modfl.core.locks import lock_dir, unlock_dir
-from modfl.core.nodes import build_task, knobs, make_node
+from modfl.core.nodes import build_task, knobs, make_node, run_codecs
 from modfl.core.params import Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
-from modfl.core.runparams import (DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
+from modfl.core.runparams import (CODEC_FLAGS, CODEC_PARAMS, DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
 from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
-SECTIONS = ("run", "model", "strategy", "task", "transport")
+SECTIONS = ("run", "model", "strategy", "task", "transport", "codec")
 # keys of `flags` that name plugins rather than run parameters
 PLUGIN_FLAGS = ("model", "strategy", "preset")
 
@@ -65,7 +66,7 @@ def _file_layers(config_file: Path | None, data: Mapping[str, Any] | None) -> tu
         unknown = [k for k in data if k not in base]
         if unknown:
             raise ConfigError(f"{config_file}: unknown section(s) {', '.join(unknown)}; "
-                              "allowed: [run], [model], [strategy], [task], [transport]")
+                              "allowed: [run], [model], [strategy], [task], [transport], [codec]")
         for sec, vals in data.items():
             if not isinstance(vals, dict):
                 raise ConfigError(f"{config_file}: {sec} must be a table ([{sec}])")
@@ -102,7 +103,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
     trspec_file = plugins.load("transports", str(base["run"].get("transport") or RUN_PARAM["transport"].default))
     for sec, params in (("run", RUN_PARAMS), ("model", mspec.params), ("strategy", sspec.params),
-                        ("task", tspec.params), ("transport", trspec_file.params)):
+                        ("task", tspec.params), ("transport", trspec_file.params), ("codec", CODEC_PARAMS)):
         check_file_types(params, base[sec], f"{where_file} [{sec}]")
     run_given = {**tspec.run_defaults, **base["run"]}
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
@@ -122,7 +123,18 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
                                                           f"strategy {sspec.name}")},
         "task": {"name": tspec.name, **resolve_params(tspec.params, given["task"], f"task {tspec.name}")},
         "transport": resolve_params(trspec.params, given["transport"], f"transport {trspec.name}"),
+        "codec": resolve_codec(base["codec"], flags, where_file),
     }
+
+
+def resolve_codec(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
+    """The `[codec]` table: the file's keys, then the flags (`--codec`, `--down-codec`, `--codec-policy`); every
+    spec parsed now, so a bad one is refused before anything is built (module names: when the model is built)."""
+    table = dict(given)
+    table.update({key: flags[flag] for flag, key in CODEC_FLAGS.items() if flags.get(flag) is not None})
+    codec = resolve_params(CODEC_PARAMS, table, f"{where} [codec]")
+    parse_codecs(codec)
+    return codec
 
 
 def resolve_config_dict(data: Mapping[str, Any]) -> dict:
@@ -238,7 +250,8 @@ class Assembled:
             partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=run["seed"],
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
-            hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads)
+            hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
+            codecs=run_codecs(config, self.partition))
 
     def _transport(self, ctx: TransportContext, link: Any):
         """(transport, {client: samples}) in the one call form of the transport's kind."""
@@ -286,7 +299,11 @@ def identity(config: Mapping[str, Any]) -> dict:
     """The part of the config that defines the run's trajectory (resume checks it): everything but the keys a resume
     may change, the transport (and its [transport] options) and where the run lives."""
     run = {k: v for k, v in config["run"].items() if k not in RESUME_MUTABLE | {"out", "name"}}
-    return {"run": run, "model": config["model"], "strategy": config["strategy"], "task": config["task"]}
+    out = {"run": run, "model": config["model"], "strategy": config["strategy"], "task": config["task"]}
+    codec = config.get("codec") or {}
+    if any(codec.get(k) not in (None, "", "none") for k in ("up", "down", "policy")):
+        out["codec"] = codec        # only then: a run without codecs keeps the identity (and hash) it always had
+    return out
 
 
 # -- the one start ----------------------------------------------------------------------------------------------------
@@ -371,8 +388,10 @@ def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, A
     if flags.get("preset") and flags["preset"] != stored["model"].get("preset"):
         raise ConfigError(f"--resume {rd.path}: that run used preset {stored['model'].get('preset')!r}; "
                           "the preset cannot change on resume")
+    stored_codec = stored.get("codec") if isinstance(stored.get("codec"), dict) else {}
     changed = {k: RUN_PARAM[k].coerce(v, f"--resume {rd.path}") if k in RUN_PARAM else v for k, v in flags.items()
-               if v is not None and k not in PLUGIN_FLAGS and stored["run"].get(k) != v}
+               if v is not None and k not in PLUGIN_FLAGS and
+               (stored_codec.get(CODEC_FLAGS[k], "none") if k in CODEC_FLAGS else stored["run"].get(k)) != v}
     bad = sorted(set(changed) - RESUME_MUTABLE)
     if bad or extra:
         names = [f"--{k.replace('_', '-')}" for k in [*bad, *extra]]

@@ -17,6 +17,8 @@ import torch
 from torch import nn
 
 from modfl.core.accumulator import UpdateAccumulator, similarity_keys
+from modfl.core.codec import CodecMap, Codecs
+from modfl.core.coding import KeySpace, ServerCoding
 from modfl.core.interrupts import uninterrupted
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition, parameter_keys
@@ -55,7 +57,8 @@ class Federation:
                  partition: ModulePartition, global_state: dict[str, torch.Tensor], rounds: int, seed: int,
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
                  hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
-                 client_samples: dict[int, int] | None = None, threads: int | None = None):
+                 client_samples: dict[int, int] | None = None, threads: int | None = None,
+                 codecs: Codecs | None = None):
         self.model = model
         self.threads = threads          # the run's thread count, recorded in checkpoints (a resume reuses it)
         self.run_id: str | None = None  # drawn at the first checkpoint; binds the run's files (core/integrity.py)
@@ -82,6 +85,12 @@ class Federation:
             client_samples = {c: len(task.client_dataset(c)) for c in self.client_ids}
         self.ctx = build_context(partition, global_state, task.num_clients, client_samples, rounds, local_epochs, seed)
         self.key_module = dict(self.ctx.key_module)
+        # codecs (docs/architecture.md, "Codecs"): (uplink, downlink); the server's coding state exists only when one
+        # of them is not the identity, so a run without codecs is bitwise the loop it always was
+        self.codecs = codecs or Codecs()
+        self.space = KeySpace(global_state, self.key_module)
+        self.coding = (ServerCoding(self.codecs, self.space, global_state, seed, partition.names)
+                       if self.codecs.active else None)
         strategy.setup(self.ctx)
         self.ledger = CommLedger(self.key_module)
         self.state = RunState(compute_s={c: 0.0 for c in self.client_ids})
@@ -124,8 +133,9 @@ class Federation:
         pi = 0
         while phase is not None:
             plan = plan_phase(self.ctx, phase, where=f"strategy {self.strategy.label()}, round {r}")
-            if self.budget_bytes is not None and self.ledger.total() + plan.bytes_total > self.budget_bytes:
-                self.state.stopped = (f"budget: round {r} phase {phase.name} would move {plan.bytes_total / 1e9:.4f} "
+            cost = self.phase_bytes(plan)
+            if self.budget_bytes is not None and self.ledger.total() + cost > self.budget_bytes:
+                self.state.stopped = (f"budget: round {r} phase {phase.name} would move {cost / 1e9:.4f} "
                                       f"GB, exceeding the {self.budget_bytes / 1e9:g} GB budget")
                 return False
             if self.hooks.phase_start:
@@ -174,6 +184,35 @@ class Federation:
         for cid in sorted(held):
             yield held[cid]
 
+    def phase_bytes(self, plan: PhasePlan) -> int:
+        """What the phase's messages will count in the ledger (before any is sent: the budget stop)."""
+        if self.coding is None:
+            return plan.bytes_total
+        down, up = self.coding.phase_bytes(plan.download, plan.broadcast, plan.upload, plan.trained, plan.clients)
+        return len(plan.clients) * (down + up)
+
+    def _downlink(self, keys: Sequence[str], clients: Sequence[int], r: int, pi: int, what: str) -> dict:
+        """The message that sends `keys` of the global model to `clients` (coded: the server adopts what they get)."""
+        if self.coding is None:
+            return {k: self.global_state[k] for k in keys}
+        return self.coding.send(keys, clients, self.global_state, ("down", r, pi, what))
+
+    def _decoded(self, reply, phase: Phase, up_keys: Sequence[str], trained: Sequence[str],
+                 who: str) -> tuple[dict, dict]:
+        """(the update the server aggregates, the message as the ledger counts it, in the phase's layout order)."""
+        if self.coding is None:
+            upd, coded = reply.update, ()
+            counted = {k: reply.update[k] for k in up_keys if k in reply.update}
+        else:
+            upd, coded = self.coding.decode_upload(reply.update, up_keys, trained, who)
+            counted = {n: reply.update[n] for n in self.space.layout(up_keys, self.coding.uplink(trained))}
+        if phase.upload_values:
+            # the update against the server's copy, so mean and spread are taken about one common base (a coded
+            # module's upload already is the change since that copy)
+            upd = {k: (v - self.global_state[k]) if k not in coded and k in self.global_state and
+                   v.shape == self.global_state[k].shape else v for k, v in upd.items()}
+        return upd, counted
+
     def _accumulator(self, phase: Phase, up_keys: Sequence[str]) -> UpdateAccumulator:
         groups: dict[str, list[str]] = {}
         for k in up_keys:
@@ -188,6 +227,8 @@ class Federation:
         bytes_up = 0
         client_metrics: dict[int, dict[str, float]] = {}
         seen: list[int] = []
+        if self.coding is not None and phase.upload_values and up_keys:
+            self.coding.check_values_base(clients, up_keys, work.train_modules, f"round {r} phase {phase.name}")
         for reply in self._in_order(self.transport.run_phase(work), clients):
             enrolled = self.ctx.client_samples[reply.client_id]
             if not 0 < reply.num_samples <= enrolled:
@@ -196,15 +237,11 @@ class Federation:
                                 f"samples but enrolled with {enrolled}; its update is refused")
             seen.append(reply.client_id)
             if acc is not None:
-                upd = reply.update
-                if phase.upload_values:
-                    # the update against the server's copy, so mean and spread are taken about one common base
-                    upd = {k: (v - self.global_state[k]) if k in self.global_state and
-                           v.shape == self.global_state[k].shape else v for k, v in upd.items()}
+                upd, counted = self._decoded(reply, phase, up_keys, work.train_modules,
+                                             f"round {r} phase {phase.name}: client {reply.client_id}")
                 acc.add(reply.client_id, reply.num_samples, upd)
-                # in the plan's key order, so the ledger does not depend on how a transport orders a reply's tensors
-                bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id,
-                                               {k: reply.update[k] for k in up_keys if k in reply.update})
+                # in the plan's order, so the ledger does not depend on how a transport orders a reply's tensors
+                bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id, counted)
             self.state.compute_s[reply.client_id] = self.state.compute_s.get(reply.client_id, 0.0) + reply.seconds
             client_metrics[reply.client_id] = dict(reply.metrics, seconds=reply.seconds, samples=reply.num_samples)
             if self.hooks.client_done:
@@ -213,13 +250,14 @@ class Federation:
 
     def _run_phase(self, r: int, pi: int, plan: PhasePlan) -> PhaseResult:
         phase, clients, up_keys, bc_keys = plan.phase, plan.clients, plan.upload, plan.broadcast
-        down = {k: self.global_state[k] for k in plan.download}
+        down = self._downlink(plan.download, clients, r, pi, "download")
         bytes_down = 0
         if down:
             for c in clients:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
+        uplink = self.coding.uplink(plan.trained) if self.coding is not None else CodecMap()
         work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
-                         phase.local_epochs, phase.upload_values)
+                         phase.local_epochs, phase.upload_values, upload_layout=self.space.layout(up_keys, uplink))
         acc = self._accumulator(phase, up_keys) if up_keys else None
         bytes_up, client_metrics, seen = self._receive(r, pi, phase, work, clients, up_keys, acc)
         if sorted(seen) != list(clients):
@@ -228,17 +266,21 @@ class Federation:
                 raise RuntimeError(f"phase {phase.name} of round {r}: no reply from clients {missing}")
             # closed at a deadline with a quorum: the phase's participants are those who answered
             clients = tuple(sorted(seen))
+            if self.coding is not None:
+                self.coding.forget(missing)     # whatever they applied, they get values next time
         if acc is not None:
             agg = acc.finalize()
             if phase.apply:
                 apply_delta(self.global_state, agg.update)
+                if self.coding is not None:
+                    self.coding.changed(agg.update)
             similarity, update, weights = agg.similarity, agg.update, agg.weights
             sqw, sqm = agg.key_sq_norm_weighted, agg.key_sq_norm_mean
         else:
             similarity, update, sqw, sqm = {}, {}, {}, {}
             total = sum(client_metrics[c]["samples"] for c in clients) or 1
             weights = {c: client_metrics[c]["samples"] / total for c in clients}
-        bc = {k: self.global_state[k] for k in bc_keys}
+        bc = self._downlink(bc_keys, clients, r, pi, "broadcast")
         self.transport.broadcast(clients, bc)
         if bc_keys:
             for c in clients:
@@ -304,6 +346,10 @@ class Federation:
         if states is not None:
             flat = {f"{cid}/{k}": v for cid, st in states.items() for k, v in st.items()}
             record["clients_sha256"] = save_tensors(cpath, flat, meta)
+        codec_meta = None
+        if self.coding is not None:
+            tensors, codec_meta = self.coding.state_dict()
+            record["codec_sha256"] = save_tensors(rd.checkpoints / f"round_{r:04d}.codec.safetensors", tensors, meta)
         ledger_text = self.ledger.to_csv()
         atomic_write_text(rd.ledger, ledger_text)
         record["ledger_sha256"] = integrity.text_digest(ledger_text)
@@ -316,6 +362,8 @@ class Federation:
             "ledger_rows": len(self.ledger.rows), "metrics_lines": len(self.metrics_lines),
             "threads": self.threads or torch.get_num_threads(), "integrity": record,
         }
+        if codec_meta is not None:
+            info["codec"] = {"file": f"round_{r:04d}.codec.safetensors", **codec_meta}
         rd.write_json(rd.latest, integrity.seal(info))
         for old in rd.checkpoints.glob("round_*.safetensors"):
             if not old.name.startswith(f"round_{r:04d}."):
@@ -337,6 +385,7 @@ class Federation:
         self._restore_global(info, record)
         if info.get("clients"):
             self.transport.load_client_states(self._read_clients(info, record))
+        self._restore_coding(info, record)
         self.strategy.load_state_dict(info["strategy"])
         self.state = RunState(next_round=info["next_round"],
                               compute_s={int(k): v for k, v in info["compute_s"].items()},
@@ -386,6 +435,18 @@ class Federation:
                                 "resume with the same model and preset")
             v.copy_(gstate[k])
 
+    def _restore_coding(self, info: dict, record: dict) -> None:
+        """The server's codec state (mirror, residuals, who holds what) as the checkpoint recorded it."""
+        saved = info.get("codec")
+        if (saved is None) != (self.coding is None):
+            raise UserError(f"{self.rundir.latest}: the checkpoint was written "
+                            f"{'with' if saved else 'without'} codecs and this run has "
+                            f"{'none' if saved else 'some'}; resume with the run's own config")
+        if saved is None:
+            return
+        tensors, _ = self._checked_file(self.rundir.checkpoints / saved["file"], info, record, "codec_sha256")
+        self.coding.load_state_dict(tensors, saved)
+
     def _read_clients(self, info: dict, record: dict) -> dict[int, dict[str, torch.Tensor]]:
         flat, _ = self._checked_file(self.rundir.checkpoints / info["clients"], info, record, "clients_sha256")
         states: dict[int, dict[str, torch.Tensor]] = {}
@@ -434,6 +495,7 @@ class Federation:
         total = self.ledger.total()
         return {
             "strategy": self.strategy.label(),
+            "codec": self.codec_summary(),
             "rounds_completed": self.state.next_round,
             "rounds_planned": self.rounds,
             "clients": len(self.client_ids),
@@ -451,6 +513,21 @@ class Federation:
             # the task's names for its results, so `modfl report` reads them from the run, not from the task's code
             "vocabulary": vocabulary.to_json() if (vocabulary := Vocabulary.of(self.task)) else None,
         }
+
+    def codec_summary(self) -> dict:
+        """The codecs as specs, and per direction the modules whose codec is lossless for every tensor they carry
+        (`fp16` on float16 tensors; `none` always), so a run says when its compression lost nothing."""
+        out: dict[str, Any] = {}
+        c = self.codecs
+        out["policy"] = c.policy.spec() if c.policy is not None else None
+        for direction, codecs in (("up", c.policy.lo if c.policy else c.up), ("down", c.down)):
+            out[direction] = codecs.spec() or "none"
+            mods = {}
+            for k, m in self.key_module.items():
+                mods.setdefault(m, []).append(self.space.dtypes[k])
+            out[f"lossless_{direction}"] = [m for m in self.partition.names if m in mods and
+                                            all(codecs.of(m).lossless_for(d) for d in mods[m])]
+        return out
 
     def save_final(self) -> None:
         """The final model (and iso's client models) and the complete ledger (a run stopped by its budget may have

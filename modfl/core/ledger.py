@@ -2,7 +2,8 @@
 
 The accounting rule is in docs/architecture.md, section "The math" (Communication).
 
-Bytes are tensor payload bytes (numel x element size) of what was sent; GB are 10^9 bytes. The ledger is the single
+Bytes are the bytes of the message that travelled (`modfl.core.codec.payload_bytes`: numel x element size of every
+tensor in it, a codec's values, scales, indices and key headers included); GB are 10^9 bytes. The ledger is the single
 source of the communication cost that summaries, budgets and plots report.
 """
 
@@ -15,6 +16,8 @@ from dataclasses import dataclass, astuple
 from typing import Iterable, Mapping
 
 import torch
+
+from modfl.core.codec import module_of_name, tensor_bytes
 
 FIELDS = ("round", "phase_index", "phase", "direction", "module", "client", "bytes")
 
@@ -38,8 +41,8 @@ class CommLedger:
     def record(self, round_: int, phase_index: int, phase: str, direction: str, client: int,
                tensors: Mapping[str, torch.Tensor]) -> int:
         per_module: dict[str, int] = defaultdict(int)
-        for k, t in tensors.items():
-            per_module[self.key_module[k]] += t.numel() * t.element_size()
+        for name, t in tensors.items():
+            per_module[module_of_name(name, self.key_module)] += tensor_bytes(t.shape, t.dtype)
         for mod, b in per_module.items():
             self.rows.append(LedgerRow(round_, phase_index, phase, direction, mod, client, int(b)))
         return int(sum(per_module.values()))

@@ -14,6 +14,10 @@ from typing import Any, Mapping
 import torch
 
 from modfl.core import plugins
+from modfl.core.codec import Codecs
+from modfl.core.codecspec import parse_codecs
+from modfl.core.coding import ClientCoding, KeySpace
+from modfl.core.partition import is_travelling
 from modfl.core.transport import ClientNode
 from modfl.errors import UserError
 
@@ -43,12 +47,27 @@ def build_task(config: Mapping[str, Any], mspec, model, num_clients: int, **over
     return tspec.factory(num_clients=num_clients, seed=int(config["run"]["seed"]), **task_kwargs)
 
 
+def run_codecs(config: Mapping[str, Any], partition=None) -> Codecs:
+    """A run's codecs from its `[codec]` table (none when it has none); module names checked against `partition`."""
+    return parse_codecs(config.get("codec"), partition.names if partition is not None else None)
+
+
+def client_coding(config: Mapping[str, Any], partition, state) -> ClientCoding | None:
+    """A client's codec state for this run's codecs (None without codecs)."""
+    codecs = run_codecs(config, partition)
+    if not codecs.active:
+        return None
+    key_module = {k: partition.module_of(k) for k, v in state.items() if is_travelling(v)}
+    return ClientCoding(codecs, KeySpace(state, key_module), state, partition.names)
+
+
 def make_node(config: Mapping[str, Any], task, index: int, model, partition, state, device: str,
               client_id: int | None = None) -> ClientNode:
     """Client `index` of `task` as a node; `client_id` (default `index`) seeds its local updates."""
     run = config["run"]
     return ClientNode(index if client_id is None else client_id, task.client_dataset(index), task.collate,
-                      task.batch_size, model, partition, state, int(run["seed"]), lr=run["lr"], device=device)
+                      task.batch_size, model, partition, state, int(run["seed"]), lr=run["lr"], device=device,
+                      coding=client_coding(config, partition, state))
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ GROUPS = {
     "models": "modfl.models",
     "tasks": "modfl.tasks",
     "transports": "modfl.transports",
+    "codecs": "modfl.codecs",
     "commands": "modfl.commands",
 }
 BUILTIN_DIST = "modfl"
@@ -163,8 +164,20 @@ class CommandSpec:
             raise TypeError(f"CommandSpec {self.name!r}: give exactly one of typer_app or command")
 
 
+@dataclass(frozen=True)
+class CodecSpec:
+    """An update codec (docs/plugins.md, "Codecs"): `factory(arg, error_feedback)` returns a `modfl.core.codec.Codec`.
+    `arg` is the text after the colon of a spec (`topk:0.01` -> "0.01", None when absent); `error_feedback` is True
+    for `NAME+ef`, False for `NAME-ef`, None for the codec's own default. A bad argument raises CodecError."""
+    name: str
+    description: str
+    factory: Callable[..., Any]
+    #: what `arg` may be, for `modfl plugins` and the error of a bad spec ("" when the codec takes none)
+    arg_help: str = ""
+
+
 SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec,
-              "commands": CommandSpec}
+              "codecs": CodecSpec, "commands": CommandSpec}
 
 
 @dataclass

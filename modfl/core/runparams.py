@@ -40,6 +40,21 @@ RUN_PARAMS: tuple[Param, ...] = (
 )
 RUN_PARAM = {p.name: p for p in RUN_PARAMS}
 
+# `[codec]`: the run's update codecs (docs/architecture.md, "Codecs"); a spec is "int8", "topk:0.01",
+# "backbone=int8,view=fp16" (modfl.core.codecspec). Part of the run's identity: a resume keeps them.
+CODEC_PARAMS: tuple[Param, ...] = (
+    Param("up", str, "none", "uplink codec: none, fp16, bf16, int8[:stochastic], topk:F (error feedback on), "
+          "per module MODULE=CODEC, comma-separated"),
+    Param("down", str, "none", "downlink codec (coded changes since the copy every receiver holds)"),
+    Param("policy", str, "", "a module-aware codec policy (docs/architecture.md, Codecs): focus:HI/LO gives the "
+          "modules the adaptive method picked codec HI and the rest LO (uplink)"),
+)
+# the flags that set them (`modfl train --codec int8 --down-codec fp16`): flag name -> [codec] key
+CODEC_FLAGS: dict[str, str] = {"codec": "up", "down_codec": "down", "codec_policy": "policy"}
+CODEC_FLAG_PARAMS: tuple[Param, ...] = tuple(
+    Param(flag, str, None, p.help, nullable=True) for flag, key in CODEC_FLAGS.items()
+    for p in CODEC_PARAMS if p.name == key)
+
 # [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id
 # order whatever their arrival order), so a run may be resumed on another one; device and threads change float
 # reduction order at most, and a resumed auto-thread run reuses its recorded count.

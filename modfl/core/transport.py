@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import torch
 from torch import nn
 
+from modfl.core.coding import ClientCoding, split_codec_state
 from modfl.core.partition import ModulePartition
 from modfl.core.seeding import derive_seed
 from modfl.core.statedict import clone_state, delta
@@ -39,6 +40,10 @@ class PhaseWork:
     upload_keys: tuple[str, ...]
     local_epochs: int
     upload_values: bool = False               # reply carries values of upload_keys, not updates
+    #: the exact tensors (name -> (shape, dtype)) a reply's update must hold: the upload keys themselves, or with a
+    #: codec its coded groups (modfl.core.codec.expected_layout). Transports check replies against it before the
+    #: loop decodes them; the download's and broadcast's own names say what they carry (values or coded changes).
+    upload_layout: Mapping[str, tuple] | None = None
 
 
 @dataclass
@@ -107,7 +112,7 @@ class ClientNode:
 
     def __init__(self, client_id: int, samples: Sequence[Any], collate: Callable, batch_size: int,
                  model: nn.Module, partition: ModulePartition, initial_state: Mapping[str, torch.Tensor],
-                 run_seed: int, lr: float = 1e-3, device: str = "cpu"):
+                 run_seed: int, lr: float = 1e-3, device: str = "cpu", coding: ClientCoding | None = None):
         self.client_id = client_id
         self.samples = samples
         self.collate = collate
@@ -118,14 +123,33 @@ class ClientNode:
         self.run_seed = run_seed
         self.lr = lr
         self.device = device
+        # codecs (docs/architecture.md, "Codecs"): the mirror of the server's model and error-feedback residuals
+        self.coding = coding
 
     @property
     def num_samples(self) -> int:
         return len(self.samples)
 
     def receive(self, tensors: Mapping[str, torch.Tensor]) -> None:
+        """Apply a downlink (values, or a codec's coded changes)."""
+        if self.coding is not None:
+            self.coding.receive(tensors, self.state, f"client {self.client_id}: downlink")
+            return
         for k, v in tensors.items():
             self.state[k].copy_(v)
+
+    def saved_state(self) -> dict[str, torch.Tensor]:
+        """Everything the client must keep across a restart: its model state and, with codecs, their state."""
+        if self.coding is None:
+            return self.state
+        return {**self.state, **self.coding.state_dict()}
+
+    def load_saved_state(self, saved: Mapping[str, torch.Tensor]) -> None:
+        model, codec = split_codec_state(saved)
+        for k, v in model.items():
+            self.state[k].copy_(v)
+        if self.coding is not None:
+            self.coding.load_state_dict(codec)
 
     def work(self, w: PhaseWork) -> Reply:
         self.receive(w.download)
@@ -141,6 +165,9 @@ class ClientNode:
             self.state[k].copy_(v)
         upd = ({k: self.state[k].clone() for k in w.upload_keys} if w.upload_values
                else delta(after, before, w.upload_keys))
+        if self.coding is not None:
+            upd = self.coding.encode_upload(upd, w.upload_keys, w.upload_values, w.train_modules,
+                                            (self.run_seed, "up", w.round, w.phase_index, self.client_id))
         m = dict(stats.metrics)
         m["loss"] = stats.mean_loss
         m["steps"] = stats.steps

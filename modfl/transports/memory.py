@@ -27,11 +27,14 @@ class MemoryTransport(Transport):
             self.runners[cid].receive(tensors)
 
     def client_states(self):
+        return {cid: r.saved_state() for cid, r in self.runners.items()}
+
+    def client_models(self, round: int):
         return {cid: r.state for cid, r in self.runners.items()}
 
     def load_client_states(self, states) -> None:
         for cid, st in states.items():
-            self.runners[cid].receive(st)
+            self.runners[cid].load_saved_state(st)
 
 
 def _memory(nodes, context) -> MemoryTransport:
