@@ -103,12 +103,20 @@ def cost(
     strategy: Optional[list[str]] = typer.Option(None, help="methods to estimate: a strategy name or a paper label "
                                                  "(t2, a3, m35; default: the paper's set)"),
     seed: int = typer.Option(0, help="run seed (for strategies whose plan depends on it, e.g. FedLAMA's cohorts)"),
+    codec: Optional[str] = typer.Option(None, "--codec", help="uplink codec, as modfl train takes it (int8, "
+                                        "topk:0.01, backbone=int8,view=fp16)"),
+    down_codec: Optional[str] = typer.Option(None, "--down-codec", help="downlink codec"),
+    codec_policy: Optional[str] = typer.Option(None, "--codec-policy", help="module-aware uplink policy "
+                                               "(focus:HI/LO)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes). Strategy
-    options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5)."""
+    options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5). With --codec / --down-codec the
+    figures are the bytes the ledger will bill, by planning the run's phases (exact for fixed plans)."""
     from modfl.reporting.cost import estimate_methods
-    rows = estimate_methods(model, preset, clients, rounds, strategy, parse_extra(list(ctx.args)), seed)
+    table = {k: v for k, v in (("up", codec), ("down", down_codec), ("policy", codec_policy)) if v}
+    rows = estimate_methods(model, preset, clients, rounds, strategy, parse_extra(list(ctx.args)), seed,
+                            codec=table or None)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return

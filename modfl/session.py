@@ -202,8 +202,9 @@ def validate(config: dict, at: Path | None = None) -> None:
     check_config(config, at)
     check_transport(config, remote_ok=True)
     torch.manual_seed(config["run"]["seed"])
-    precheck_strategy(plugins.load("strategies", config["strategy"]["name"]), config,
-                      plugins.build_model(config["model"])[1])
+    model = plugins.build_model(config["model"])[1]
+    precheck_strategy(plugins.load("strategies", config["strategy"]["name"]), config, model)
+    run_codecs(config, model.partition())
 
 
 def check_transport(config: Mapping[str, Any], link: Any = None, remote_ok: bool = False) -> None:
@@ -237,6 +238,7 @@ class Assembled:
         self.model = plugins.build_model(config["model"])[1].to(run["device"])
         # the strategy's own checks (zeta <= modules, known --modules) before the task, which may generate data
         precheck_strategy(sspec, config, self.model)
+        self.codecs = run_codecs(config, self.model.partition())    # module names, before any data is made
         self.task = build_task(config, mspec, self.model, run["clients"])
         self.partition = self.model.partition()
         self.partition.validate(self.model.state_dict().keys())
@@ -251,7 +253,7 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
-            codecs=run_codecs(config, self.partition))
+            codecs=self.codecs)
 
     def _transport(self, ctx: TransportContext, link: Any):
         """(transport, {client: samples}) in the one call form of the transport's kind."""

@@ -126,3 +126,30 @@ def test_focus_policy_gives_the_picked_modules_more_bits():
     n_keys = sum(1 for k, m in fed.key_module.items())
     assert base[("partial", "up")] / 2 <= rows[("partial", "up")] <= base[("partial", "up")] / 2 + 4 * n_keys * 4 * 3
     assert fed.summary()["codec"]["policy"] == "focus:fp16/int8"
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--codec", "zip"], "unknown codec 'zip'; known codecs"),
+    (["--codec", "x=int8"], "unknown module 'x'"),
+    (["--codec", "topk"], "--codec topk:0.01"),
+    (["--down-codec", "int8:fast"], "'stochastic' or 'nearest'"),
+    (["--codec", "int8", "--codec-policy", "focus:fp16/int8"], "not both"),
+    (["--codec-policy", "focus:fp16"], "focus:HI/LO"),
+])
+def test_bad_codec_flags_are_one_line_refusals_that_leave_nothing(capsys, tmp_path, args, msg):
+    from cliutil import main
+    code, _, err = main(capsys, "train", "--model", "toy", "--rounds", "1", "--out", str(tmp_path), *args)
+    assert code == 2 and msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_resume_keeps_the_codecs(capsys, tmp_path):
+    from cliutil import main
+    code, out, err = main(capsys, "train", "--model", "toy", "--rounds", "1", "--out", str(tmp_path), "--codec",
+                          "int8", "--json")
+    assert code == 0, err
+    run = next(tmp_path.iterdir())
+    code, _, err = main(capsys, "train", "--resume", str(run), "--rounds", "2", "--codec", "fp16")
+    assert code == 2 and "--codec cannot change" in err, err
+    code, _, err = main(capsys, "train", "--resume", str(run), "--rounds", "2", "--codec", "int8")
+    assert code == 0, err

@@ -233,12 +233,16 @@ class ServerCoding:
         for k in plain:
             if k in self.mirror:
                 self.mirror[k].copy_(global_state[k])
+        self.delivered(keys, clients)
+        return message
+
+    def delivered(self, keys: Sequence[str], clients: Sequence[int]) -> None:
+        """`keys` reached `clients`: they now hold the mirror's next version (also what `modfl cost` simulates)."""
         for k in keys:
             self.version[k] += 1
             for c in clients:
                 self.held.setdefault(c, {})[k] = self.version[k]
             self.dirty.discard(k)
-        return message
 
     def forget(self, clients: Iterable[int]) -> None:
         """These clients may not have applied the last downlinks (absent at a deadline): send them values next."""

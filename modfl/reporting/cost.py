@@ -12,7 +12,9 @@ from typing import Sequence
 
 from modfl.core import plugins
 from modfl.core.params import resolve_params
+from modfl.core.codecspec import parse_codecs
 from modfl.core.plan import build_context
+from modfl.core.strategy import CostEstimate
 from modfl.core.runparams import DEFAULT_MODEL, check_preset
 from modfl.errors import ConfigError, UserError
 
@@ -48,14 +50,16 @@ def method_strategy(method: str):
     return method, {}
 
 
-def context_for(model_name: str | None, preset: str | None, clients: int, rounds: int, seed: int = 0):
+def context_for(model_name: str | None, preset: str | None, clients: int, rounds: int, seed: int = 0,
+                with_state: bool = False):
     mspec = plugins.load("models", model_name or DEFAULT_MODEL)
     preset = check_preset(mspec, preset)
     if clients < 1 or rounds < 0:
         raise ConfigError("--clients must be >= 1 and --rounds >= 0")
     model = mspec.factory(preset)
     # the estimates are closed forms in n; sample counts only weight the mean, so 1 per client is as good as any
-    return build_context(model.partition(), model.state_dict(), clients, _UnitSamples(clients), rounds, 1, seed)
+    ctx = build_context(model.partition(), model.state_dict(), clients, _UnitSamples(clients), rounds, 1, seed)
+    return (ctx, model.state_dict()) if with_state else ctx
 
 
 class _UnitSamples(Mapping):
@@ -77,10 +81,14 @@ class _UnitSamples(Mapping):
 
 
 def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None,
-                     options: Mapping[str, object] | None = None, seed: int = 0) -> list[dict]:
+                     options: Mapping[str, object] | None = None, seed: int = 0,
+                     codec: Mapping[str, str] | None = None) -> list[dict]:
     """One row per method. `options` are strategy parameters as `modfl train` takes them (`--phi 3`): each method
-    gets those its strategy declares, and an option no method's strategy declares is an error."""
-    ctx = context_for(model_name, preset, clients, rounds, seed)
+    gets those its strategy declares, and an option no method's strategy declares is an error. `codec`: a `[codec]`
+    table (up, down, policy); then each row is the billed bytes of a run with those codecs (`codec_cost`)."""
+    ctx, state = context_for(model_name, preset, clients, rounds, seed, with_state=True)
+    codecs = parse_codecs(codec, ctx.modules) if codec else None
+    codecs = codecs if codecs is not None and codecs.active else None
     explicit = bool(methods)
     methods = list(methods) if methods else default_methods()
     options = dict(options or {})
@@ -100,6 +108,8 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
             strat = spec.factory(**params)
             strat.setup(ctx)
             est = strat.estimate_cost(ctx)
+            if codecs is not None and est is not None:
+                est = _with_codecs(spec, params, ctx, state, codecs, est)
         except ConfigError as e:
             if explicit:
                 raise
@@ -118,3 +128,21 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
         raise ConfigError(f"unknown option(s) {', '.join('--' + k.replace('_', '-') for k in unused)} for the methods "
                           f"{', '.join(methods)}; see modfl train --strategy NAME --help for a strategy's options")
     return rows
+
+
+def _with_codecs(spec, params, ctx, state, codecs, est: CostEstimate) -> CostEstimate:
+    """The estimate with codecs, by simulation (`codec_cost`): exact where the plan is fixed, else the S_m bounds."""
+    from modfl.reporting.codec_cost import simulate_bytes
+
+    def run(cheap_first: bool) -> int:
+        strat = spec.factory(**params)
+        strat.setup(ctx)
+        return simulate_bytes(strat, ctx, state, codecs, cheap_first)
+    low = run(True)
+    if est.exact:
+        return CostEstimate(low, low, True, f"simulated plan with codecs {codecs.up.spec() or 'none'} up / "
+                            f"{codecs.down.spec() or 'none'} down", est.note)
+    high = run(False)
+    low, high = min(low, high), max(low, high)
+    return CostEstimate(low, high, low == high, "simulated plan with codecs", (est.note + "; " if est.note else "")
+                        + "bounds: S_m ordered to pick the cheapest, then the dearest modules")
