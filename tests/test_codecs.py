@@ -202,3 +202,27 @@ def test_spec_errors_are_one_line_and_name_the_fix():
         parse_codec_map("int8,fp16")
     assert parse_codec_map("a=int8", ["a", "b"]).spec() == "a=int8"
     assert parse_codec_map("topk:0.01").of("z").spec() == "topk:0.01"
+
+
+@pytest.mark.parametrize("name,args", [("none", [None]), ("fp16", [None]), ("bf16", [None]),
+                                       ("int8", [None, "stochastic"]), ("topk", ["0.01", "0.5", "1"])])
+def test_builtin_codecs_pass_the_plugin_contract(name, args):
+    from modfl.core import plugins
+    from modfl.testing import check_codec_plugin
+    check_codec_plugin(plugins.load("codecs", name), args)
+
+
+def test_the_contract_check_finds_a_codec_that_lies_about_its_layout():
+    from modfl.testing import ContractViolation, check_codec
+
+    class Liar(Int8):
+        def layout(self, numel):
+            return {"q": ((numel,), torch.int8)}        # forgets its scales: the ledger would under-count
+    with pytest.raises(ContractViolation, match="layout"):
+        check_codec(Liar())
+
+    class Noisy(Int8):
+        def encode(self, x, generator=None):
+            return super().encode(x + torch.randn(x.shape), generator)   # draws from the global RNG
+    with pytest.raises(ContractViolation, match="same generator seed|farther"):
+        check_codec(Noisy())

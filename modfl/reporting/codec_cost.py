@@ -5,7 +5,9 @@ follow from the phase plan and from which receivers hold the server's mirror (th
 values). The simulation walks the strategy's rounds with `plan_phase` and the server's own `ServerCoding.phase_bytes`
 - the functions the loop bills with - so for a strategy whose plan does not depend on training (`estimate_cost` says
 exact) the figure is the ledger's, to the byte. For one that selects modules by S_m it runs twice, with S_m ordered so
-that the cheapest and then the dearest modules are picked: the bounds of that selection.
+that the cheapest and then the dearest modules are picked: the bounds of that selection. A strategy that adapts on
+other signals (FedLAMA's intervals, from the clients' spread) gets its own bounds scaled by the codecs' byte ratio on
+a simulated plan, marked approximate.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ def _fake_similarity(ctx: StrategyContext, coding: ServerCoding, cheap_first: bo
 
 
 def simulate_bytes(strategy, ctx: StrategyContext, state: Mapping[str, torch.Tensor], codecs: Codecs,
-                   cheap_first: bool = True) -> int:
-    """The ledger total of a run of `strategy` (already `setup(ctx)`) with `codecs`, without training."""
+                   cheap_first: bool = True, asked: list | None = None) -> int:
+    """The ledger total of a run of `strategy` (already `setup(ctx)`) with `codecs`, without training. `asked`, when
+    given, gains True if a phase asked for S_m (the plan then depends on it)."""
     coding = ServerCoding(codecs, KeySpace(state, ctx.key_module), state, ctx.seed, ctx.modules)
     similarity = _fake_similarity(ctx, coding, cheap_first)
     total = 0
@@ -42,6 +45,8 @@ def simulate_bytes(strategy, ctx: StrategyContext, state: Mapping[str, torch.Ten
             total += len(plan.clients) * (down + up)
             coding.delivered(plan.download, plan.clients)
             coding.delivered(plan.broadcast, plan.clients)
+            if phase.similarity and asked is not None:
+                asked.append(True)
             zeros = {k: 0.0 for k in plan.upload}
             result = PhaseResult(round=r, phase=phase, participants=plan.clients,
                                  weights={c: 1.0 / len(plan.clients) for c in plan.clients},

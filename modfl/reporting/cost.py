@@ -131,18 +131,26 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
 
 
 def _with_codecs(spec, params, ctx, state, codecs, est: CostEstimate) -> CostEstimate:
-    """The estimate with codecs, by simulation (`codec_cost`): exact where the plan is fixed, else the S_m bounds."""
+    """The estimate with codecs, by simulation (`codec_cost`): exact where the plan is fixed, the S_m bounds for a
+    strategy that selects on S_m, else the strategy's own bounds scaled by the codecs' ratio (approximate)."""
+    from modfl.core.codec import Codecs
     from modfl.reporting.codec_cost import simulate_bytes
 
-    def run(cheap_first: bool) -> int:
+    def run(cheap_first: bool, with_codecs=codecs, asked=None) -> int:
         strat = spec.factory(**params)
         strat.setup(ctx)
-        return simulate_bytes(strat, ctx, state, codecs, cheap_first)
-    low = run(True)
+        return simulate_bytes(strat, ctx, state, with_codecs, cheap_first, asked)
+    what = f"simulated plan, codecs {codecs.up.spec() or 'none'} up / {codecs.down.spec() or 'none'} down"
+    asked: list = []
+    low = run(True, asked=asked)
     if est.exact:
-        return CostEstimate(low, low, True, f"simulated plan with codecs {codecs.up.spec() or 'none'} up / "
-                            f"{codecs.down.spec() or 'none'} down", est.note)
-    high = run(False)
-    low, high = min(low, high), max(low, high)
-    return CostEstimate(low, high, low == high, "simulated plan with codecs", (est.note + "; " if est.note else "")
-                        + "bounds: S_m ordered to pick the cheapest, then the dearest modules")
+        return CostEstimate(low, low, True, what, est.note)
+    if asked:
+        high = run(False)
+        low, high = min(low, high), max(low, high)
+        return CostEstimate(low, high, low == high, what, (est.note + "; " if est.note else "")
+                            + "bounds: S_m ordered to pick the cheapest, then the dearest modules")
+    raw = run(True, Codecs()) or 1
+    return CostEstimate(int(est.low * low / raw), int(-(-est.high * low // raw)), False, what,
+                        (est.note + "; " if est.note else "") + "approximate: the strategy's own bounds times the "
+                        "codecs' byte ratio on one simulated plan (it adapts on what training shows)")

@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from modfl.core.params import Param
-from modfl.core.plugins import ModelSpec, StrategySpec, TaskSpec, TransportSpec
+from modfl.core.plugins import CodecSpec, ModelSpec, StrategySpec, TaskSpec, TransportSpec
 from modfl.errors import UserError
 from modfl.testing.violation import Findings
 
-_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec)
+_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec, CodecSpec)
 
 
 def check_spec(spec: Any) -> None:
@@ -31,7 +31,7 @@ def check_spec(spec: Any) -> None:
         f.add("description is empty; `modfl plugins` shows it as the one-line summary")
     if not callable(spec.factory):
         f.add(f"factory {spec.factory!r} is not callable")
-    _check_params(spec.params, f)
+    _check_params(getattr(spec, "params", ()), f)
     if isinstance(spec, ModelSpec):
         if not spec.presets or not all(isinstance(p, str) and p for p in spec.presets):
             f.add(f"presets {spec.presets!r} must be a non-empty tuple of names")
