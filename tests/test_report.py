@@ -83,10 +83,12 @@ def test_table_markdown_csv_and_default_budget(suite_dir):
     assert rows["t1"].compute_s == pytest.approx((11.0, math.sqrt(2)))
     md = to_markdown(rep)
     assert md.splitlines()[0] == ("| method | seeds | Seen AP | Similar AP | Novel AP | Overall AP | comm. GB | comp. s "
-                                  "| overall AP @ 0.15 GB |")
-    assert "| t1 | 2 | 32.00 ± 2.83 | 22.00 ± 2.83 | 12.00 ± 2.83 | 22.00 ± 2.83 | 0.2 | 11.0 ± 1.4 | 17.00 ± 2.83 |" in md
-    assert "| a2 | 2 | 22.00 ± 2.83 | 21.00 ± 1.41 | 17.00 ± 4.24 | 20.00 ± 2.83 | 0.15 | 10.0 ± 0.0 | 20.00 ± 2.83 |" in md
-    assert "| iso | 2 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 0 | 10.0 ± 0.0 | 6.00 ± 1.41 |" in md
+                                  "| overall AP @ 0.15 GB | frontier |")
+    assert "| t1 | 2 | 32.00 ± 2.83 | 22.00 ± 2.83 | 12.00 ± 2.83 | 22.00 ± 2.83 | 0.2 | 11.0 ± 1.4 | 17.00 ± 2.83 | yes |" in md
+    assert "| a2 | 2 | 22.00 ± 2.83 | 21.00 ± 1.41 | 17.00 ± 4.24 | 20.00 ± 2.83 | 0.15 | 10.0 ± 0.0 | 20.00 ± 2.83 | yes |" in md
+    assert "| iso | 2 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 0 | 10.0 ± 0.0 | 6.00 ± 1.41 | yes |" in md
+    # each is cheapest at its level: iso sends nothing, a2 less than t1, t1 scores highest
+    assert rep.frontier == ("iso", "a2", "t1")
     # a2 leads t1 by 3 AP at 0.15 GB; the stds add to 5.66, so the lead is within the spread
     assert "a2 leads with overall AP 20.00 ± 2.83 over 2 seed(s); runner-up t1 17.00 ± 2.83, gap 3.00" in rep.verdict
     assert "within the seed spread" in rep.verdict
@@ -150,7 +152,15 @@ def test_report_command_writes_files_and_plots(suite_dir, tmp_path):
     assert (rd / "table.md").read_text().splitlines()[2].startswith("| a2 | 2 |")   # the suite's method order
     runs_csv = list(csv.DictReader(io.StringIO((rd / "runs.csv").read_text())))
     assert len(runs_csv) == 6 and {r["overall_AP_at_budget"] for r in runs_csv if r["method"] == "t1"} == {"15.0", "19.0"}
-    assert sorted(p.name for p in (rd / "plots").iterdir()) == ["loss.png", "metric_vs_comm.png", "selection.png",
-                                                                 "similarity.png"]
+    assert sorted(p.name for p in (rd / "plots").iterdir()) == ["frontier.png", "loss.png", "metric_vs_comm.png",
+                                                                 "selection.png", "similarity.png"]
     for p in (rd / "plots").iterdir():
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pareto_front_keeps_only_the_undominated():
+    from modfl.reporting.frontier import pareto_front
+    pts = [("a", 0.1, 10.0), ("b", 0.2, 9.0), ("c", 0.2, 12.0), ("d", 0.05, 3.0), ("e", 0.1, 10.0),
+           ("f", float("nan"), 30.0)]
+    # b is beaten by c (same bytes, more AP) and by a; e ties a exactly (neither dominates); nan is left out
+    assert pareto_front(pts) == ["d", "a", "e", "c"]

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from modfl.errors import UserError
+from modfl.reporting.frontier import report_front
 from modfl.reporting.runload import RunRecord, runs_vocabulary
 
 GB = 1e9
@@ -127,6 +128,7 @@ class Report:
     budget_bytes: float | None
     budget_is_default: bool
     verdict: str
+    frontier: tuple[str, ...] = ()      # methods no other beats on both GB and the final headline metric
 
 
 def build_report(runs: Sequence[RunRecord], *, budget_gb: float | None = None, metric: str | None = None,
@@ -168,7 +170,9 @@ def build_report(runs: Sequence[RunRecord], *, budget_gb: float | None = None, m
             row.at_budget = mean_std([v for v in vals if v == v])
         rows.append(row)
     verdict = _verdict(rows, budget, is_default, headline, metric)
-    return Report(metric, splits, headline, rows, budget, is_default, verdict)
+    rep = Report(metric, splits, headline, rows, budget, is_default, verdict)
+    rep.frontier = tuple(report_front(rep))
+    return rep
 
 
 def _verdict(rows: list[MethodRow], budget: float | None, is_default: bool, headline: str, metric: str) -> str:
@@ -201,7 +205,7 @@ def headers(rep: Report) -> list[str]:
     h = ["method", "seeds"] + [f"{s.capitalize()} {rep.metric}" for s in rep.splits] + ["comm. GB", "comp. s"]
     if rep.budget_bytes is not None:
         h.append(f"{rep.headline_split} {rep.metric} @ {rep.budget_bytes / GB:.4g} GB")
-    return h
+    return h + ["frontier"]
 
 
 def table_cells(rep: Report) -> list[list[str]]:
@@ -212,7 +216,7 @@ def table_cells(rep: Report) -> list[list[str]]:
         cells += [_fmt_gb(*r.gb), fmt_ms(*r.compute_s, ".1f")]
         if rep.budget_bytes is not None:
             cells.append(fmt_ms(*r.at_budget) if r.at_budget else "-")
-        out.append(cells)
+        out.append(cells + ["yes" if r.method in rep.frontier else ""])
     return out
 
 
@@ -234,7 +238,8 @@ def to_csv(rep: Report) -> str:
     for s in rep.splits:
         cols += [f"{s}_{rep.metric}_mean", f"{s}_{rep.metric}_std"]
     cols += ["gb_mean", "gb_std", "compute_s_mean", "compute_s_std", "budget_gb",
-             f"{rep.headline_split}_{rep.metric}_at_budget_mean", f"{rep.headline_split}_{rep.metric}_at_budget_std"]
+             f"{rep.headline_split}_{rep.metric}_at_budget_mean", f"{rep.headline_split}_{rep.metric}_at_budget_std",
+             "frontier"]
     w.writerow(cols)
     for r in rep.rows:
         row = [r.method, " ".join(str(s) for s in r.seeds), r.unfinished]
@@ -243,7 +248,7 @@ def to_csv(rep: Report) -> str:
         row += [_num(r.gb[0]), _num(r.gb[1]), _num(r.compute_s[0]), _num(r.compute_s[1]),
                 _num(None if rep.budget_bytes is None else rep.budget_bytes / GB)]
         row += [_num(r.at_budget[0]), _num(r.at_budget[1])] if r.at_budget else ["", ""]
-        w.writerow(row)
+        w.writerow(row + [int(r.method in rep.frontier)])
     return buf.getvalue()
 
 

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from modfl.reporting.report import GB, Report, curve  # noqa: E402
+from modfl.reporting.frontier import plot_frontier  # noqa: E402
 from modfl.reporting.runload import RunRecord  # noqa: E402
 
 
@@ -156,5 +157,6 @@ def write_report_plots(groups: dict[str, list[RunRecord]], rep: Report, out_dir:
     done = [plot_metric_vs_comm(groups, rep, out_dir / "metric_vs_comm.png"),
             plot_similarity(groups, out_dir / "similarity.png"),
             plot_selection(groups, out_dir / "selection.png"),
-            plot_loss(groups, out_dir / "loss.png")]
+            plot_loss(groups, out_dir / "loss.png"),
+            plot_frontier(rep, out_dir / "frontier.png")]
     return [p for p in done if p is not None]
