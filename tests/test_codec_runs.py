@@ -153,3 +153,15 @@ def test_resume_keeps_the_codecs(capsys, tmp_path):
     assert code == 2 and "--codec cannot change" in err, err
     code, _, err = main(capsys, "train", "--resume", str(run), "--rounds", "2", "--codec", "int8")
     assert code == 0, err
+
+
+def test_a_run_says_which_modules_its_codec_carried_losslessly():
+    from modfl.reporting.progress import codec_line
+    fed = toy_federation("fedavg", rounds=1, codec="fp16", down_codec="int8").federation
+    for k, m in fed.key_module.items():
+        if m == "cls_head":
+            fed.space.dtypes[k] = torch.float16        # as if the module's tensors were float16
+    s = fed.codec_summary()
+    assert s["lossless_up"] == ["cls_head"] and s["lossless_down"] == []
+    assert codec_line(s) == "codecs: up fp16, down int8; lossless up for cls_head"
+    assert codec_line(toy_federation("fedavg", rounds=1).federation.codec_summary()) == ""

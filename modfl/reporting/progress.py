@@ -195,12 +195,28 @@ class RunDisplay:
             f"wall {s['wall_s']:.1f} s",
         ]
         self._line("; ".join(facts))
+        codec = codec_line(s.get("codec"))
+        if codec:
+            self._line(codec)
         if s.get("stopped"):
             self._line(f"stopped: {s['stopped']}")
         self._line(f"run directory: {s['run_dir']}")
 
     def _line(self, text: str) -> None:
         self.console.print(escape(text), highlight=False, soft_wrap=True)
+
+
+def codec_line(codec: dict | None) -> str:
+    """What the run's codecs were and which modules they carried losslessly ("" for a run without codecs)."""
+    if not codec or (codec.get("up") == "none" and codec.get("down") == "none" and not codec.get("policy")):
+        return ""
+    up = codec.get("policy") or codec.get("up")
+    parts = [f"codecs: up {up}, down {codec.get('down')}"]
+    for d in ("up", "down"):
+        lossless = codec.get(f"lossless_{d}") or []
+        if lossless and codec.get(d) != "none":
+            parts.append(f"lossless {d} for {', '.join(lossless)}")
+    return "; ".join(parts)
 
 
 def summary_table(final: dict | None, initial: dict | None = None) -> Table | None:
