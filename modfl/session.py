@@ -268,7 +268,9 @@ class Assembled:
         if spec.kind == plugins.SPAWNS:
             samples = {c: len(self.task.client_dataset(c)) for c in range(self.task.num_clients)}
             return spec.factory(replace(ctx, client_samples=samples), **opts), samples
-        check_memory(self.task.num_clients, ctx.global_state)
+        codecs = self.codecs
+        feedback = any(c.error_feedback for m in codecs.uplinks() for c in (m.default, *m.modules.values()))
+        check_memory(self.task.num_clients, ctx.global_state, copies=1 + codecs.active + feedback)
         nodes = [make_node(self.config, self.task, c, self.model, self.partition, ctx.global_state,
                            self.config["run"]["device"]) for c in range(self.task.num_clients)]
         samples = {n.client_id: n.num_samples for n in nodes}
@@ -286,10 +288,12 @@ def _mem_available() -> int | None:
     return None
 
 
-def check_memory(clients: int, state: Mapping[str, torch.Tensor], available: int | None = None) -> None:
-    """In-process clients each hold a copy of the model state: refuse a federation whose states alone would take
-    more than 80 % of the memory available now, before building any (the kernel's OOM killer gives no message)."""
-    need = clients * sum(t.numel() * t.element_size() for t in state.values())
+def check_memory(clients: int, state: Mapping[str, torch.Tensor], available: int | None = None,
+                 copies: int = 1) -> None:
+    """In-process clients each hold a copy of the model state (`copies` of it with codecs: the mirror of the
+    server's model, error-feedback residuals): refuse a federation whose states alone would take more than 80 % of
+    the memory available now, before building any (the kernel's OOM killer gives no message)."""
+    need = clients * copies * sum(t.numel() * t.element_size() for t in state.values())
     available = _mem_available() if available is None else available
     if available is not None and need > 0.8 * available:
         raise ConfigError(f"{clients} in-process clients need {need / 1e9:.1f} GB for their model states, more than "
