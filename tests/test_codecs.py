@@ -226,3 +226,20 @@ def test_the_contract_check_finds_a_codec_that_lies_about_its_layout():
             return super().encode(x + torch.randn(x.shape), generator)   # draws from the global RNG
     with pytest.raises(ContractViolation, match="same generator seed|farther"):
         check_codec(Noisy())
+
+
+def test_one_module_partly_as_values_and_partly_coded():
+    state, space = _space()
+    codecs = Codecs(down=parse_codec_map("int8"))
+    server_state = {k: torch.randn(v.shape) for k, v in state.items()}
+    server = ServerCoding(codecs, space, server_state, run_seed=0, modules=("a", "b", "c"))
+    client = ClientCoding(codecs, space, server_state, ("a", "b", "c"))
+    local = {k: torch.zeros(v.shape) for k, v in state.items()}
+    client.receive(server.send(["a.w"], [0], server_state, ("d", 0)), local)
+    server_state["a.w"] += 0.5
+    server_state["a.b"] += 0.5
+    msg = server.send(["a.w", "a.b"], [0], server_state, ("d", 1))     # a.w held: coded; a.b never sent: values
+    assert "a.b" in msg and msg["@a/keys"].tolist() == [0]
+    client.receive(msg, local)
+    for k in ("a.w", "a.b"):
+        assert torch.equal(local[k], server_state[k])

@@ -130,18 +130,23 @@ class ClientCoding:
         self.residual: State = {}
 
     def receive(self, message: Mapping[str, torch.Tensor], state: State, who: str = "downlink") -> None:
-        """Apply a downlink to `state` (values overwrite; coded changes are added to the mirror)."""
-        keys = message_keys(message, self.space, who)
-        tensors, coded = decode_message(message, keys, self.space, self._codecs_of(message), who)
-        for k, v in tensors.items():
-            new = self.mirror[k] + v if k in coded else v
-            self.mirror[k].copy_(new)
-            state[k].copy_(new)
-
-    def _codecs_of(self, message: Mapping[str, torch.Tensor]) -> CodecMap:
-        """A downlink's codec per module: the down codec for coded groups, none for plain keys (values)."""
-        coded = {n[len(GROUP):].split("/", 1)[0] for n in message if n.startswith(GROUP)}
-        return CodecMap(NONE, {m: self.down.of(m) for m in coded})
+        """Apply a downlink to `state`: plain tensors are values, coded groups changes added to the mirror. One module
+        may arrive partly as values (keys this client had not held) and partly coded."""
+        plain = {n: t for n, t in message.items() if not n.startswith(GROUP)}
+        groups = {n: t for n, t in message.items() if n.startswith(GROUP)}
+        values, _ = decode_message(plain, message_keys(plain, self.space, who), self.space, CodecMap(), who)
+        coded_keys = message_keys(groups, self.space, who)
+        modules = {self.space.key_module[k] for k in coded_keys}
+        if any(self.down.of(m).identity for m in modules):
+            raise CodecError(f"{who}: a coded group for a module this run sends uncoded")
+        changes, _ = decode_message(groups, coded_keys, self.space,
+                                    CodecMap(NONE, {m: self.down.of(m) for m in modules}), who)
+        for k, v in values.items():
+            self.mirror[k].copy_(v)
+            state[k].copy_(v)
+        for k, v in changes.items():
+            self.mirror[k].copy_(self.mirror[k] + v)
+            state[k].copy_(self.mirror[k])
 
     def encode_upload(self, update: Mapping[str, torch.Tensor], keys: Sequence[str], values: bool,
                       trained: Sequence[str], seed_parts: Sequence) -> State:
