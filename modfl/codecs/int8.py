@@ -47,8 +47,14 @@ class Int8(Codec):
         q, scale = parts["q"], parts["scale"]
         if not torch.isfinite(scale).all() or (scale < 0).any():
             raise CodecError("int8: scales must be finite and >= 0")
-        qb = F.pad(q.to(torch.float32), (0, scale.numel() * BLOCK - numel)).view(-1, BLOCK)
-        return (qb * scale[:, None]).view(-1)[:numel].clone()
+        # one pass: int8 x float32 promotes q exactly, so this is q.float() * s without the intermediate copies
+        out = torch.empty(numel, dtype=torch.float32)
+        full = numel // BLOCK
+        if full:
+            torch.mul(q[: full * BLOCK].view(full, BLOCK), scale[:full, None], out=out[: full * BLOCK].view(full, BLOCK))
+        if numel > full * BLOCK:
+            torch.mul(q[full * BLOCK:], scale[full], out=out[full * BLOCK:])
+        return out
 
     def spec(self):
         return "int8" + (":stochastic" if self.stochastic else "") + ("+ef" if self.error_feedback else "")
