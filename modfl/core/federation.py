@@ -213,6 +213,13 @@ class Federation:
                    v.shape == self.global_state[k].shape else v for k, v in upd.items()}
         return upd, counted
 
+    def _upload_decoder(self, up_keys: Sequence[str], trained: Sequence[str]):
+        """PhaseWork.decode_upload: what the server will aggregate of a reply (None without codecs)."""
+        if self.coding is None or not up_keys:
+            return None
+        coding = self.coding
+        return lambda update: coding.decode_upload(update, up_keys, trained, "coded update")[0]
+
     def _accumulator(self, phase: Phase, up_keys: Sequence[str]) -> UpdateAccumulator:
         groups: dict[str, list[str]] = {}
         for k in up_keys:
@@ -257,7 +264,8 @@ class Federation:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, down)
         uplink = self.coding.uplink(plan.trained) if self.coding is not None else CodecMap()
         work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
-                         phase.local_epochs, phase.upload_values, upload_layout=self.space.layout(up_keys, uplink))
+                         phase.local_epochs, phase.upload_values, upload_layout=self.space.layout(up_keys, uplink),
+                         decode_upload=self._upload_decoder(up_keys, plan.trained))
         acc = self._accumulator(phase, up_keys) if up_keys else None
         bytes_up, client_metrics, seen = self._receive(r, pi, phase, work, clients, up_keys, acc)
         if sorted(seen) != list(clients):

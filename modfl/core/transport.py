@@ -44,6 +44,10 @@ class PhaseWork:
     #: codec its coded groups (modfl.core.codec.expected_layout). Transports check replies against it before the
     #: loop decodes them; the download's and broadcast's own names say what they carry (values or coded changes).
     upload_layout: Mapping[str, tuple] | None = None
+    #: with codecs, the server's decoding of a reply's update (what it will aggregate); raises CodecError for one that
+    #: matches the layout but does not decode (a wrong key header, an index out of range). A transport that can refuse
+    #: one client's reply without stopping the run (the file drop's quarantine) calls it; None without codecs.
+    decode_upload: Callable[[Mapping[str, torch.Tensor]], dict] | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from modfl.core.coding import split_codec_state
 from modfl.core.nodes import ClientData, build_node  # noqa: F401  (ClientData: part of this module's API)
 from modfl.core.rundir import load_tensors, save_tensors
 from modfl.core.transport import ClientNode, PhaseWork
@@ -113,7 +114,7 @@ class _Step:
         if self._node is None:
             node = build_node(self.config, self.data, self.device)
             if self.saved is not None:
-                node.receive(self.saved)
+                node.load_saved_state(self.saved)      # the model and, with codecs, the mirror and residuals
             if node.num_samples > self.bundle.samples:
                 raise UserError(f"this client holds {node.num_samples} samples but enrolled with "
                                 f"{self.bundle.samples}; the server would refuse its updates (re-enrol with the right "
@@ -122,8 +123,14 @@ class _Step:
         return self._node
 
     def current_state(self) -> dict[str, torch.Tensor]:
-        # what the state file holds unless this step changed it: answering an evaluation request needs no model build
-        return self.node().state if self._node is not None or self.saved is None else self.saved
+        """The robot's whole state (what the state file keeps): the model's tensors and, with codecs, the mirror of
+        the server's model and the error-feedback residuals (`codec/...`). What the state file holds unless this step
+        changed it: answering an evaluation request needs no model build."""
+        return self.node().saved_state() if self._node is not None or self.saved is None else self.saved
+
+    def model_state(self) -> dict[str, torch.Tensor]:
+        """The model's tensors only (what an evaluation request gets; codec state never leaves the robot)."""
+        return split_codec_state(self.current_state())[0]
 
     def mark(self, event: str) -> None:
         """Record `event` as handled, in the state file with the current tensors."""
@@ -139,7 +146,7 @@ class _Step:
     def evaluation(self, r: int, last: bool) -> bool:
         """Answer round r's evaluation request (see `_answer_evaluation`); False: wait."""
         event = f"r{r:04d}:evaluate"
-        if not _answer_evaluation(self.layout, self.bundle, r, event in self.handled, last, self.current_state,
+        if not _answer_evaluation(self.layout, self.bundle, r, event in self.handled, last, self.model_state,
                                   self.report, self.log):
             return False
         if event not in self.handled:

@@ -23,6 +23,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 
 import torch
 
+from modfl.core.codec import CodecError, layout_bytes
 from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
 from modfl.transports.filedrop.atomic import atomic_write, fsync_dir
@@ -41,6 +42,14 @@ HEADER_SLACK = 1 << 20
 # 23 kB for 224 tensors): the header limit stays near 1 MiB, so parsing a hostile one costs little
 HEADER_PER_TENSOR = 4 * 96
 TRIAL_SUFFIX = ".trial"         # an outbox file linked into the state directory, until it verifies
+
+
+def limits_for(layout: Mapping[str, tuple]) -> Limits:
+    """Size limits of a file carrying the tensors of `layout` (name -> (shape, dtype)): their payload bytes
+    (`modfl.core.codec.layout_bytes`, what the ledger counts) plus room for the header."""
+    header = HEADER_SLACK + HEADER_PER_TENSOR * len(layout) + 4 * sum(len(k) for k in layout)
+    return Limits(max_header_bytes=min(header, Limits().max_header_bytes),
+                  max_file_bytes=layout_bytes(layout) + header + 8)
 
 
 class DropPending(Exception):
@@ -113,10 +122,7 @@ class FileDropTransport(Transport):
         self._absent: tuple[int, ...] = ()
         self._models: tuple[int, dict[int, dict[str, torch.Tensor]]] | None = None
         self._unsynced: list[Path] = []
-        update_bytes = sum(t.numel() * t.element_size() for t in template.values())
-        header = HEADER_SLACK + HEADER_PER_TENSOR * len(template) + 4 * sum(len(k) for k in template)
-        self.limits = Limits(max_header_bytes=min(header, Limits().max_header_bytes),
-                             max_file_bytes=update_bytes + header + 8)
+        self.limits = limits_for({k: (tuple(t.shape), t.dtype) for k, t in template.items()})
         self.book = QuarantineBook(state.state_dir, layout, quarantine, self.log)
         layout.create(self.names)
         self._clear_trials()
@@ -165,7 +171,7 @@ class FileDropTransport(Transport):
                     if f.name.endswith(TRIAL_SUFFIX):
                         f.unlink(missing_ok=True)
 
-    def _take(self, name: str, r: int, path: Path, expect: Mapping, spec, check=None):
+    def _take(self, name: str, r: int, path: Path, expect: Mapping, spec, check=None, limits: Limits | None = None):
         """Client `name`'s verified message at `path` (an outbox file of round `r`), or None while it is missing or
         incomplete; a Rejected one is quarantined.
 
@@ -177,7 +183,8 @@ class FileDropTransport(Transport):
         whatever replaced the drop's file meanwhile, and a file that fails (or kills the server) is never kept."""
         key = self.st.client_key(name)
         kept = self._accepted_dir / f"r{r:04d}" / f"{name}.{path.name}"
-        msg = self._read_kept(kept, key, expect, spec, check)
+        limits = limits or self.limits
+        msg = self._read_kept(kept, key, expect, spec, check, limits)
         if msg is not None or not os.path.lexists(path) or self.book.known(path) is not None:
             return msg
         try:
@@ -186,7 +193,7 @@ class FileDropTransport(Transport):
         except FileNotFoundError:
             return None                            # gone between the look and the link
         try:
-            msg = self._verify(trial or path, key, expect, spec, check)
+            msg = self._verify(trial or path, key, expect, spec, check, limits)
         except Incomplete:
             return None
         except Rejected as e:
@@ -200,18 +207,18 @@ class FileDropTransport(Transport):
             self._unsynced.append(kept)
         return msg
 
-    def _verify(self, path: Path, key, expect: Mapping, spec, check):
-        msg = open_message(path, key, expect, self.limits, spec=spec)
+    def _verify(self, path: Path, key, expect: Mapping, spec, check, limits: Limits):
+        msg = open_message(path, key, expect, limits, spec=spec)
         if check is not None:
             check(msg)
         return msg
 
-    def _read_kept(self, kept: Path, key, expect: Mapping, spec, check):
+    def _read_kept(self, kept: Path, key, expect: Mapping, spec, check, limits: Limits):
         """The message this server accepted earlier (a restart), or None."""
         if not kept.exists():
             return None
         try:
-            msg = self._verify(kept, key, expect, spec, check)
+            msg = self._verify(kept, key, expect, spec, check, limits)
         except (Incomplete, Rejected):
             kept.unlink(missing_ok=True)           # not ours (the state directory was tampered with): read the drop
             return None
@@ -298,7 +305,7 @@ class FileDropTransport(Transport):
             got = set(json.loads(closure.read_text())["participants"])
             self._absent = tuple(c for c in wanted if self.names[c] not in got)
             wanted = [c for c in wanted if self.names[c] in got]
-        spec = spec_of({k: self.template[k] for k in work.upload_keys})
+        spec, limits = self._update_spec(work)
         pending = set(wanted)
         if self.spawn is not None:
             self.spawn([self.names[c] for c in sorted(pending)], r, p)
@@ -306,7 +313,7 @@ class FileDropTransport(Transport):
         announced: set[int] = set()
         while True:
             for c in sorted(pending):
-                reply = self._read_update(c, r, p, wd, spec)
+                reply = self._read_update(c, work, wd, spec, limits)
                 if reply is not None:
                     pending.discard(c)
                     yield reply
@@ -337,19 +344,36 @@ class FileDropTransport(Transport):
                 announced = set(pending)
             time.sleep(self.poll_s)
 
-    def _read_update(self, c: int, r: int, p: int, wd: str, spec) -> Reply | None:
-        name = self.names[c]
+    def _update_spec(self, work: PhaseWork):
+        """(spec, limits) of the phase's updates: exactly `work.upload_layout` (the upload keys themselves, or with a
+        codec its coded groups), and size limits from that layout's payload bytes."""
+        layout = work.upload_layout
+        if layout is None:
+            layout = {k: (tuple(self.template[k].shape), self.template[k].dtype) for k in work.upload_keys}
+        spec = {n: (dtype, tuple(shape)) for n, (shape, dtype) in layout.items()}
+        return spec, limits_for(layout)
+
+    def _read_update(self, c: int, work: PhaseWork, wd: str, spec, limits: Limits) -> Reply | None:
+        name, r, p = self.names[c], work.round, work.phase_index
 
         def check(m) -> None:
             self.st.check_samples(name, m.body.get("samples"))
-            big = too_large_to_average(m.tensors)
+            tensors = m.tensors
+            if work.decode_upload is not None:
+                try:
+                    tensors = work.decode_upload(m.tensors)     # what the server would aggregate
+                except CodecError as e:
+                    raise Rejected(str(e)) from None
+                except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
+                    raise Rejected(f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})") from None
+            big = too_large_to_average(tensors)
             if big is not None:
                 raise Rejected(f"tensor {big!r} has values too large to average (its squared norm is beyond float32's "
                                "range)")
 
         msg = self._take(name, r, self.layout.update_path(name, r, p),
                          {"federation": self.st.federation, "kind": "update", "sender": name, "round": r, "phase": p,
-                          "base": wd}, spec, check=check)
+                          "base": wd}, spec, check=check, limits=limits)
         if msg is None:
             return None
         samples = msg.body["samples"]
