@@ -66,17 +66,42 @@ def test_tensors_cross_as_npy_bytes_bitwise_and_byte_counts_match_the_ledger_rul
     # Flower's own count adds the .npy header and key of every tensor
     assert rec.count_bytes() > wire.tensor_bytes(ts)
     back["w"].add_(1.0)                     # the received tensor owns its memory
-    with pytest.raises(UserError, match="bfloat16"):
-        wire.to_record({"b": torch.zeros(2, dtype=torch.bfloat16)})
+    with pytest.raises(UserError, match="float8"):
+        wire.to_record({"b": torch.zeros(2, dtype=torch.float8_e4m3fn)})
+
+
+def test_coded_messages_cross_flowers_wire_form_unchanged():
+    """A codec's message (names with `@` and `/`, int8 / int32 / bfloat16 parts) survives Flower's own serialization
+    (the object contents a SuperLink stores and forwards) bit for bit, in order, and its bytes are payload_bytes."""
+    from flwr.supercore.inflatable.inflatable_object import get_all_nested_objects
+    from flwr.supercore.inflatable.inflatable_utils import inflate_object_from_contents
+    from modfl.core.codec import payload_bytes
+    g = torch.Generator().manual_seed(0)
+    msg = {"@backbone/keys": torch.tensor([0, 2, 5], dtype=torch.int32),
+           "@backbone/q": torch.randint(-127, 128, (300,), dtype=torch.int8, generator=g),
+           "@backbone/scale": torch.rand(2, generator=g), "@view/idx": torch.tensor([3, 9], dtype=torch.int32),
+           "@view/val": torch.randn(2, generator=g), "@head/values": torch.randn(7, generator=g).bfloat16(),
+           "plain.weight": torch.randn(4, 3, generator=g)}
+    content = RecordDict({"update": wire.to_record(msg)})
+    objects = {oid: o.deflate() for oid, o in get_all_nested_objects(content).items()}
+    back = wire.from_record(inflate_object_from_contents(content.object_id, objects)["update"])
+    assert list(back) == list(msg) and _equal(back, msg)
+    assert wire.array_record_bytes(content["update"]) == payload_bytes(msg) == wire.tensor_bytes(msg)
 
 
 def test_reply_round_trip_and_wrong_keys_refused():
     r = Reply(1, 24, {"a": torch.ones(2)}, 0.5, {"loss": 0.25, "steps": 3})
-    back = wire.parse_reply(wire.reply_content(r), 1, ("a",))
+    lay = {"a": ((2,), torch.float32)}
+    back = wire.parse_reply(wire.reply_content(r), 1, lay)
     assert (back.client_id, back.num_samples, back.seconds) == (1, 24, 0.5)
     assert back.metrics == {"loss": 0.25, "steps": 3} and isinstance(back.metrics["steps"], int)
     with pytest.raises(UserError, match="wrong keys"):
-        wire.parse_reply(wire.reply_content(r), 1, ("a", "b"))
+        wire.parse_reply(wire.reply_content(r), 1, {**lay, "b": ((1,), torch.float32)})
+    # the phase's exact layout (PhaseWork.upload_layout): shape and dtype too, in one line naming the client
+    for bad in ({"a": ((3,), torch.float32)}, {"a": ((2,), torch.float16)}):
+        with pytest.raises(UserError, match="client 1's update: a has shape") as e:
+            wire.parse_reply(wire.reply_content(r), 1, bad)
+        assert "\n" not in str(e.value)
 
 
 def _hello(cfg, ctx):
@@ -105,7 +130,7 @@ def test_client_keeps_its_state_in_context_and_on_disk(tmp_path):
     mods = tuple(model.partition().names)
     w = PhaseWork(0, 0, "full", (2,), {}, mods, None, tuple(keys), 1)
     rep = client_app.handle(wire.TRAIN, wire.server_content(wire.TRAIN, h, work=w), ctx)
-    upd = wire.parse_reply(rep, 2, keys)
+    upd = wire.parse_reply(rep, 2, {k: (tuple(state0[k].shape), state0[k].dtype) for k in keys})
     state1 = wire.from_record(ctx.state[client_app.STATE_KEY])
     assert all(torch.equal(upd.update[k], state1[k] - state0[k]) for k in keys)
     assert any(not torch.equal(state1[k], state0[k]) for k in keys)

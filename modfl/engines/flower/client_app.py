@@ -5,9 +5,10 @@ A node learns the federation's resolved config from the server's hello (and keep
 own data from `node_config["data-root"]`), and from then on answers the server's messages: apply pending broadcasts,
 train a phase and reply with the update, hand over or restore its local state (checkpoints and resume).
 
-The local model state lives in `context.state` (Flower carries it from message to message, in simulation and in
+The local state lives in `context.state` (Flower carries it from message to message, in simulation and in
 deployment) and, when `node_config["state-dir"]` names a directory, also on disk, so a restarted SuperNode continues
-from its own state. Building a node (model, task, data) is slow, so a process keeps the nodes it built; their tensors are
+from its own state. It is the node's whole state (`ClientNode.saved_state`): the model's tensors and, with codecs, the
+mirror of the server's model and the error-feedback residuals (`codec/...`). Building a node (model, task, data) is slow, so a process keeps the nodes it built; their tensors are
 replaced from `context.state` on every message, so which process serves a node never changes what it computes.
 """
 
@@ -84,16 +85,24 @@ def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | 
         # the modfl client id is the partition id (it seeds the client's local updates), whatever data it holds
         node = build_node(config, ClientData(root=root) if root else ClientData(shard=(pid, n)), device,
                           client_id=pid)
-        _NODES[key] = (node, {k: v.clone() for k, v in node.state.items()})
+        _NODES[key] = (node, {k: v.clone() for k, v in node.saved_state().items()})
     node, initial = _NODES[key]
     spath = Path(state_dir) / STATE_FILE if state_dir else None
     if STATE_KEY in context.state:
-        node.state = wire.from_record(context.state[STATE_KEY])
+        _restore(node, wire.from_record(context.state[STATE_KEY]))
     elif spath is not None and spath.exists() and load_tensors(spath)[1].get("config_hash") == h:
-        node.state = load_tensors(spath)[0]    # a restarted SuperNode: its own state from disk
+        _restore(node, load_tensors(spath)[0])    # a restarted SuperNode: its own state from disk
     else:
-        node.state = {k: v.clone() for k, v in initial.items()}
+        _restore(node, initial)
     return node, h, spath
+
+
+def _restore(node: ClientNode, saved) -> None:
+    """Set the node to a saved whole state (`ClientNode.saved_state`): its model and, with codecs, the mirror of the
+    server's model and the error-feedback residuals - those the saved state holds and no others."""
+    if node.coding is not None:
+        node.coding.residual.clear()
+    node.load_saved_state(saved)
 
 
 def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
@@ -110,15 +119,17 @@ def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
         down = wire.from_record(content["download"]) if "download" in content else {}
         out = wire.reply_content(node.work(wire.parse_work(rec, down, node.client_id)))
     elif kind == wire.STATE:
-        out = RecordDict({"state": wire.to_record(node.state)})
+        out = RecordDict({"state": wire.to_record(node.saved_state())})
     else:
         if kind == wire.RESTORE:
-            node.receive(wire.from_record(content["state"]))
+            _restore(node, wire.from_record(content["state"]))
         out = RecordDict({"modfl": ConfigRecord({"partition-id": node.client_id})})
-    context.state[STATE_KEY] = wire.to_record(node.state)
+    # the whole state: with codecs the mirror and residuals too, so a restarted SuperNode sends what it would have
+    saved = node.saved_state()
+    context.state[STATE_KEY] = wire.to_record(saved)
     if spath is not None:
-        save_tensors(spath, node.state, {"config_hash": h, "client": str(node.client_id),
-                                         "format": "modfl-flower-client-state-1"})
+        save_tensors(spath, saved, {"config_hash": h, "client": str(node.client_id),
+                                    "format": "modfl-flower-client-state-1"})
     return out
 
 

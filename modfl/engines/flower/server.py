@@ -26,6 +26,7 @@ from modfl.engines.flower import require_flower
 
 require_flower()
 
+from modfl.core.coding import split_codec_state  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply, Transport  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
 from modfl.engines.flower.client_app import config_hash  # noqa: E402
@@ -160,8 +161,11 @@ class FlowerTransport(Transport):
         contents = {cid: self._content(wire.TRAIN, cid, download=work.download, work=work)
                     for cid in sorted(work.clients)}
         got = self._exchange(wire.TRAIN, contents, r, pi)
+        layout = work.upload_layout
+        if layout is None:      # a PhaseWork made without one (a plugin's loop): the upload keys, any shape
+            layout = {k: None for k in work.upload_keys}
         for cid in sorted(got):
-            yield wire.parse_reply(got[cid], cid, work.upload_keys)
+            yield wire.parse_reply(got[cid], cid, layout)
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         if not tensors:
@@ -173,9 +177,14 @@ class FlowerTransport(Transport):
             self.pending[cid].append((r, pi, snap))
 
     def client_states(self) -> dict[int, dict[str, torch.Tensor]]:
+        """Every node's whole state, what a checkpoint keeps: its model and, with codecs, its mirror and residuals."""
         r, pi = self._where
         got = self._exchange(wire.STATE, {c: self._content(wire.STATE, c) for c in range(self.n)}, r, pi)
         return {c: wire.from_record(got[c]["state"]) for c in sorted(got)}
+
+    def client_models(self, round: int) -> dict[int, dict[str, torch.Tensor]]:
+        """Every node's own model (iso's evaluation and final client models): its state without the codec state."""
+        return {c: split_codec_state(st)[0] for c, st in self.client_states().items()}
 
     def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
         r, pi = self._where

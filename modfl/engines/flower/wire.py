@@ -8,7 +8,9 @@ Server -> client (`RecordDict`):
 Client -> server: "modfl" ConfigRecord (hello: partition id and samples), "update" ArrayRecord + "metrics"
 MetricRecord (train), "state" ArrayRecord (query.state).
 
-Tensors become `.npy` bytes inside Flower's `Array` (numpy save/load with pickling disabled); nothing here pickles.
+Tensors become `.npy` bytes inside Flower's `Array` (numpy save/load with pickling disabled; bfloat16 as its 16-bit
+pattern); nothing here pickles. With codecs the records hold the messages the loop made: coded groups travel under their
+own names (`@module/keys`, `@module/q`, ...), and a reply is checked against the phase's exact layout.
 ConfigRecord values cannot be None or empty lists (an empty list breaks `count_bytes` in flwr 1.42), so key lists are
 left out when empty and `train-keys-set` says whether `train_keys` was given at all.
 """
@@ -27,6 +29,7 @@ require_flower()
 
 from flwr.app import Array, ArrayRecord, ConfigRecord, MetricRecord, RecordDict  # noqa: E402
 
+from modfl.core.codec import check_layout  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
 
@@ -39,23 +42,41 @@ KINDS = (HELLO, TRAIN, STATE, RESTORE, APPLY)
 
 
 # -- tensors -------------------------------------------------------------------------------------------------------------
+# numpy has no bfloat16: such a tensor travels as the .npy of its 16-bit pattern (int16), its Array's dtype saying
+# "bfloat16", and comes back bit for bit (a `bf16` codec's values, a bfloat16 model's tensors)
+BF16 = "bfloat16"
+
+
+def _array(k: str, t: torch.Tensor) -> Array:
+    t = t.detach().to("cpu").contiguous()
+    if t.dtype == torch.bfloat16:
+        a = Array(t.view(torch.int16).numpy())
+        return Array(dtype=BF16, shape=a.shape, stype=a.stype, data=a.data)
+    try:
+        return Array(t.numpy())
+    except TypeError:
+        raise UserError(f"tensor {k} has dtype {t.dtype}, which Flower's numpy arrays cannot carry; use a float32, "
+                        "float16 or bfloat16 model with --transport flower") from None
+
+
 def to_record(tensors: Mapping[str, torch.Tensor]) -> ArrayRecord:
-    """An ArrayRecord holding `tensors` in their order (CPU copies; the dtype must be one numpy has)."""
-    arrays = {}
-    for k, t in tensors.items():
-        t = t.detach().to("cpu").contiguous()
-        try:
-            a = t.numpy()
-        except TypeError:
-            raise UserError(f"tensor {k} has dtype {t.dtype}, which Flower's numpy arrays cannot carry; use a float32 "
-                            "or float16 model with --transport flower") from None
-        arrays[k] = Array(a)
-    return ArrayRecord(arrays)
+    """An ArrayRecord holding `tensors` in their order (CPU copies). Names travel as they are: a codec's coded groups
+    (`@module/part`) too - Flower keeps an ArrayRecord's names as JSON strings."""
+    return ArrayRecord({k: _array(k, t) for k, t in tensors.items()})
+
+
+def _tensor(a: Array) -> torch.Tensor:
+    # np.load over a byte buffer gives a read-only view; torch needs memory it may own and write
+    t = torch.from_numpy(np.array(a.numpy(), copy=True))
+    if a.dtype == BF16:
+        if t.dtype != torch.int16:
+            raise UserError(f"an array labelled {BF16} holds {t.dtype} data; is the other side another modfl?")
+        t = t.view(torch.bfloat16)
+    return t
 
 
 def from_record(record: ArrayRecord) -> dict[str, torch.Tensor]:
-    # np.load over a byte buffer gives a read-only view; torch needs memory it may own and write
-    return {k: torch.from_numpy(np.array(a.numpy(), copy=True)) for k, a in record.items()}
+    return {k: _tensor(a) for k, a in record.items()}
 
 
 def tensor_bytes(tensors: Mapping[str, torch.Tensor]) -> int:
@@ -65,7 +86,8 @@ def tensor_bytes(tensors: Mapping[str, torch.Tensor]) -> int:
 
 def array_record_bytes(record: ArrayRecord) -> int:
     """The tensor payload of an ArrayRecord (numel x element size), read from its arrays' shapes and dtypes."""
-    return int(sum(int(np.prod(a.shape, dtype=np.int64)) * np.dtype(a.dtype).itemsize for a in record.values()))
+    return int(sum(int(np.prod(a.shape, dtype=np.int64)) * (2 if a.dtype == BF16 else np.dtype(a.dtype).itemsize)
+                   for a in record.values()))
 
 
 def record_bytes(content: RecordDict) -> int:
@@ -136,15 +158,18 @@ def reply_content(reply: Reply) -> RecordDict:
     return RecordDict({"update": to_record(reply.update), "metrics": MetricRecord(metrics)})
 
 
-def parse_reply(content: RecordDict, client_id: int, upload_keys) -> Reply:
+def parse_reply(content: RecordDict, client_id: int, upload_layout: Mapping[str, tuple]) -> Reply:
+    """The reply of a train message, its update exactly `upload_layout` (name -> (shape, dtype): the upload keys, or
+    with a codec its coded groups; `PhaseWork.upload_layout`), else a one-line UserError. The server decodes it."""
     if "update" not in content or "metrics" not in content:
         raise UserError(f"client {client_id} answered without an update or metrics record")
     update = from_record(content["update"])
-    wanted = set(upload_keys)
-    if set(update) != wanted:
-        extra, missing = sorted(set(update) - wanted), sorted(wanted - set(update))
-        raise UserError(f"client {client_id}'s update has the wrong keys (missing {missing[:3]}, unexpected "
-                        f"{extra[:3]}); is it running another version of the model?")
+    extra, missing = sorted(set(update) - set(upload_layout)), sorted(set(upload_layout) - set(update))
+    if extra or missing:
+        raise UserError(f"client {client_id}'s update has the wrong keys for the phase and codec (missing "
+                        f"{missing[:3]}, unexpected {extra[:3]}); is it running another version of the model?")
+    shaped = {n: v for n, v in upload_layout.items() if v is not None}      # None: any shape and dtype
+    check_layout({n: update[n] for n in shaped}, shaped, f"client {client_id}'s update")
     m = dict(content["metrics"])
     samples = int(m.pop("num-examples"))
     seconds = float(m.pop("seconds", 0.0))
