@@ -21,9 +21,9 @@ from modfl.errors import UserError  # noqa: E402
 from modfl.session import Assembled, resolve_config, with_transport  # noqa: E402
 
 
-def _config(strategy="adaptive", clients=4, rounds=3, seed=1, **extra):
+def _config(strategy="adaptive", clients=4, rounds=3, seed=1, codec=None, down=None, **extra):
     flags = {"strategy": strategy, "model": "toy", "clients": clients, "rounds": rounds, "seed": seed,
-             "eval_every": 0}
+             "eval_every": 0, **({"codec": codec} if codec else {}), **({"down_codec": down} if down else {})}
     return resolve_config(flags, {"samples_per_client": 24, **extra}, None)
 
 
@@ -171,22 +171,80 @@ def test_client_refuses_what_it_cannot_serve():
 def test_federation_over_flower_messages_equals_memory_engine(strategy, extra, tmp_path):
     cfg = _config(strategy, **extra)
     mem, fl, tr = _pair(cfg, run_dir=tmp_path)
+    _assert_equal_and_billed(mem, fl, tr, tmp_path)
+
+
+def _assert_equal_and_billed(mem, fl, tr, log_dir):
     assert _equal(mem.federation.global_state, fl.federation.global_state)
+    assert fl.federation.state.last_eval == mem.federation.state.last_eval      # iso: the clients' own models
     assert mem.federation.ledger.to_csv() == fl.federation.ledger.to_csv()
     # the message log's tensor payloads are the ledger's bytes, per round x phase x client x direction
     logged = Counter()
-    for row in csv.DictReader((tmp_path / LOG_FILE).open()):
+    for row in csv.DictReader((log_dir / LOG_FILE).open()):
         if row["record"] in ("download", "update") or row["record"].startswith("broadcast-"):
             logged[(int(row["round"]), int(row["phase_index"]), int(row["client"]), row["direction"])] += \
                 int(row["tensor_bytes"])
     ledger = Counter()
     for row in mem.federation.ledger.rows:
         ledger[(row.round, row.phase_index, row.client, row.direction)] += row.bytes
-    assert logged == +ledger and sum(ledger.values()) == mem.federation.ledger.total() > 0
-    # every node ended on what the memory engine's clients hold (the last broadcast was delivered at close)
+    assert logged == +ledger and sum(ledger.values()) == mem.federation.ledger.total()
+    assert mem.federation.ledger.total() > 0 or mem.federation.strategy.evaluates_clients      # iso moves nothing
+    # every node ended on what the memory engine's clients hold (the last broadcast was delivered at close), codec
+    # state (mirror, residuals) included
     states = {c: wire.from_record(ctx.state[client_app.STATE_KEY]) for c, ctx in
               enumerate(tr.grid.contexts.values())}
     assert all(_equal(states[c], mem.transport.client_states()[c]) for c in states)
+
+
+CODED = [("fedavg", {}, "topk:0.05", "int8:stochastic"), ("adaptive", {"zeta": 2}, "topk:0.05", "int8:stochastic"),
+         ("fedlama", {"phi": 2}, "int8", "int8"), ("static", {"modules": "2"}, "int8", "int8"),
+         ("iso", {}, "int8", "int8")]
+
+
+@pytest.mark.parametrize("strategy,extra,codec,down", CODED)
+def test_federation_with_codecs_over_flowers_wire_form_equals_memory_engine(strategy, extra, codec, down, tmp_path):
+    """Coded uploads and downlinks through Flower's own serialization: the memory run bitwise, its ledger, and the
+    bytes that crossed (the message log) equal to the ledger's, round x phase x client x direction."""
+    cfg = _config(strategy, rounds=3, codec=codec, down=down, **extra)
+    mem, fl, tr = _pair(cfg, run_dir=tmp_path, grid=FakeGrid(4, serialize=True))
+    assert fl.federation.coding is not None
+    _assert_equal_and_billed(mem, fl, tr, tmp_path)
+    names = {n for m in tr.grid.sent for rec, r in m.content.items() if rec != "modfl" and rec != "state" for n in r}
+    assert strategy == "iso" or any(n.startswith("@") for n in names), "coded downlinks crossed"
+    if codec.startswith("topk"):
+        state = wire.from_record(next(iter(tr.grid.contexts.values())).state[client_app.STATE_KEY])
+        assert any(k.startswith("codec/residual/") for k in state)
+
+
+def test_a_restarted_supernode_keeps_its_residuals(tmp_path):
+    """Every node restarted (a fresh context, no cached node) after each phase continues from its state directory:
+    the mirror and error-feedback residuals with the model, so the run is still the memory one bitwise."""
+    cfg = _config("adaptive", zeta=2, codec="topk:0.05", down="int8:stochastic")
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+    grid = FakeGrid(4, node_config={i: {"state-dir": str(tmp_path / f"node{i}")} for i in range(4)}, serialize=True)
+    fl = Assembled(with_transport(cfg, "flower-deployment"), tmp_path, link=grid)
+    restarts = []
+
+    def restart(line):
+        for node, ctx in grid.contexts.items():
+            grid.contexts[node] = Context(run_id=1, node_id=node, node_config=ctx.node_config, state=RecordDict(),
+                                          run_config={})
+            # the config came in the hello, which a restarted node does not get again
+            grid.contexts[node].state[client_app.CONFIG_KEY] = ctx.state[client_app.CONFIG_KEY]
+        client_app._NODES.clear()
+        restarts.append(line["round"])
+
+    fl.federation.hooks.phase_end = restart
+    fl.federation.run()
+    fl.transport.close()
+    assert len(restarts) >= 6
+    assert _equal(mem.federation.global_state, fl.federation.global_state)
+    assert mem.federation.ledger.to_csv() == fl.federation.ledger.to_csv()
+    from modfl.core.rundir import load_tensors
+    saved = load_tensors(tmp_path / "node0" / client_app.STATE_FILE)[0]
+    assert _equal(saved, mem.transport.client_states()[0])
+    assert any(k.startswith("codec/residual/") for k in saved)
 
 
 def test_iso_and_resume_use_the_clients_states(tmp_path):
