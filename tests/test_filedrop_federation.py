@@ -79,25 +79,26 @@ _REFS: dict[str, Path] = {}
 @pytest.fixture(scope="module")
 def memory_run(tmp_path_factory):
     """The in-memory run of a strategy (same config), run once per module and shared by the tests."""
-    def get(strategy: str) -> Path:
-        if strategy not in _REFS:
+    def get(strategy: str, *flags: str) -> Path:
+        key = " ".join((strategy, *flags))
+        if key not in _REFS:
             out = tmp_path_factory.mktemp(f"mem-{strategy}")
-            res = modfl("train", *TOY, *STRATEGIES[strategy], "--transport", "memory", "--out", out, "--json")
-            _REFS[strategy] = Path(json.loads(ok(res))["run_dir"])
-        return _REFS[strategy]
+            res = modfl("train", *TOY, *STRATEGIES[strategy], *flags, "--transport", "memory", "--out", out, "--json")
+            _REFS[key] = Path(json.loads(ok(res))["run_dir"])
+        return _REFS[key]
     return get
 
 
 class DropFed:
     """A `modfl drop` federation driven step by step through the CLI, as an operator and two robots would."""
 
-    def __init__(self, root: Path, strategy: str = "fedavg", samples: dict[str, int] | None = None):
+    def __init__(self, root: Path, strategy: str = "fedavg", samples: dict[str, int] | None = None, flags=()):
         self.home = root / "home"
         self.drop = self.home / "drop"
         self.layout = DropLayout(self.drop)
         self.samples = samples or {"c0": 24, "c1": 24}
         self.names = sorted(self.samples)
-        ok(modfl("drop", "init", self.home, *TOY, *STRATEGIES[strategy]))
+        ok(modfl("drop", "init", self.home, *TOY, *STRATEGIES[strategy], *flags))
         for name, n in self.samples.items():
             ok(modfl("drop", "enroll", self.home, name, "--samples", n))
 
@@ -195,6 +196,147 @@ def test_train_over_filedrop_equals_memory_bitwise(strategy, tmp_path, memory_ru
         for c in ("c000", "c001"):
             assert layout.model_path(c, last).is_file()
         assert not (run / "drop-server" / "accepted").exists() or not any((run / "drop-server" / "accepted").iterdir())
+
+
+# -- codecs (issue 24) -------------------------------------------------------------------------------------------------
+
+CODECS = {"topk": ("--codec", "topk:0.05", "--down-codec", "int8:stochastic"), "int8": ("--codec", "int8",
+                                                                                      "--down-codec", "int8")}
+
+
+def _payload(path: Path) -> int:
+    """The tensor bytes of a drop file (`modfl.core.codec.payload_bytes`: what the ledger counts)."""
+    from modfl.core.codec import payload_bytes
+    return payload_bytes(tensors(path))
+
+
+def assert_ledger_is_the_files(run: Path, layout: DropLayout, names: list[str]) -> None:
+    """Per round x phase x client x direction, the ledger's bytes are the tensor bytes of the drop's files: the work
+    file's download and the broadcast to every participant, each participant's update."""
+    from collections import Counter
+    import csv
+    ledger = Counter()
+    for row in csv.DictReader((run / "ledger.csv").open()):
+        ledger[(int(row["round"]), int(row["phase_index"]), int(row["client"]), row["direction"])] += int(row["bytes"])
+    files = Counter()
+    phases = [(ln["round"], ln["phase_index"]) for ln in map(json.loads, (run / "metrics.jsonl").read_text()
+                                                              .splitlines()) if ln["type"] == "phase"]
+    for r, p in phases:
+        down = _payload(layout.work_path(r, p)) + _payload(layout.broadcast_path(r, p))
+        for c, name in enumerate(names):
+            files[(r, p, c, "down")] += down
+            if layout.update_path(name, r, p).exists():
+                files[(r, p, c, "up")] += _payload(layout.update_path(name, r, p))
+    assert +files == +ledger
+
+
+@pytest.mark.parametrize("strategy,codec", [("fedavg", "topk"), ("adaptive", "topk"), ("fedlama", "int8"),
+                                            ("iso", "int8")])
+def test_train_over_filedrop_with_codecs_equals_memory_and_bills_the_files(strategy, codec, tmp_path, memory_run):
+    """Coded updates and downlinks through real files and processes (every client step a fresh process that
+    restores its residuals and mirror from its state file): the memory run bitwise, and its ledger is the bytes of
+    the drop's files."""
+    flags = CODECS[codec]
+    res = modfl("train", *TOY, *STRATEGIES[strategy], *flags, "--transport", "filedrop", "--poll-s", "0.05",
+                "--out", tmp_path, "--json")
+    run = Path(json.loads(ok(res))["run_dir"])
+    ref = memory_run(strategy, *flags)
+    assert_same_run(run, ref)
+    layout = DropLayout(run / "drop")
+    assert list_quarantine(layout) == []
+    assert_ledger_is_the_files(run, layout, ["c000", "c001"])
+    state = tensors(run / "drop-clients" / "c000" / "state" / "client_state.safetensors")
+    assert any(k.startswith("codec/mirror/") for k in state)
+    if strategy == "iso":
+        # the robots publish their models only (no codec state) for iso's evaluation
+        assert_same_model(run / "final_clients.safetensors", ref / "final_clients.safetensors")
+        assert not any("codec/" in k for k in tensors(run / "final_clients.safetensors"))
+        return
+    coded = [n for f in sorted((run / "drop").rglob("*.safetensors")) if "outbox" in f.parts or "rounds" in f.parts
+             for n in tensors(f) if n.startswith("@")]
+    assert coded, "coded messages went through the drop"
+    if codec == "topk":
+        assert any(k.startswith("codec/residual/") for k in state)
+        # the residuals the robot keeps are those of the memory run's client (its last checkpoint holds the clients'
+        # states; the robot has not applied the last broadcast yet, so only the residuals compare)
+        ck = sorted((ref / "checkpoints").glob("round_*.clients.safetensors"))[-1]
+        mem = {k.split("/", 1)[1]: v for k, v in tensors(ck).items() if k.startswith("0/codec/residual/")}
+        mine = {k: v for k, v in state.items() if k.startswith("codec/residual/")}
+        assert mine.keys() == mem.keys() and all(torch.equal(mine[k], mem[k]) for k in mem)
+
+
+def _drive(fed: DropFed, before_client=None, rounds: int = 12) -> str:
+    """Serve and step every robot until the federation finishes; `before_client(name)` runs before each robot step
+    (returns False to skip the ordinary step). Returns the server's last output."""
+    for _ in range(rounds * 3):
+        out = ok(fed.serve())
+        if "federation finished" in out:
+            return out
+        for name in fed.names:
+            if before_client is None or before_client(name) is not False:
+                ok(fed.client(name))
+    pytest.fail("the federation did not finish")
+
+
+@pytest.mark.slow
+def test_a_robot_restarted_mid_run_keeps_its_residuals_and_equals_memory(tmp_path, memory_run):
+    """`modfl drop init --codec topk:0.05 --down-codec int8:stochastic`: every robot step is a fresh process that
+    restores the model, the mirror and the error-feedback residuals from its state file; c0 is killed right after
+    publishing its round-1 update (before recording it) and redoes the step from what it saved. The run is the memory
+    one bitwise, ledger included."""
+    flags = CODECS["topk"]
+    fed = DropFed(tmp_path, "adaptive", flags=flags)
+    up = fed.update("c0", 1)
+    kills = []
+
+    def maybe_kill(name):
+        if name == "c0" and not kills and fed.layout.work_path(1, 0).exists():
+            killed(fed.client("c0", kill=f"wrote:*/{up.relative_to(fed.home)}"))
+            kills.append(up.read_bytes())
+            state = tensors(fed.home / "bundles" / "c0" / "state" / "client_state.safetensors")
+            assert any(k.startswith("codec/residual/") for k in state), "the residuals are in the robot's state file"
+
+    _drive(fed, maybe_kill)
+    assert kills and up.read_bytes() == kills[0], "the restarted robot sent the same update"
+    assert_same_run(fed.run, memory_run("adaptive", *flags))
+    assert_ledger_is_the_files(fed.run, fed.layout, fed.names)
+    assert list_quarantine(fed.layout) == []
+
+
+def _malformed(real: dict[str, torch.Tensor]) -> list[tuple[dict, str]]:
+    """Coded updates that are wrong in ways a layout check, a key-header check or the codec's own check finds, each
+    with (a piece of) the reason the server must give."""
+    mod = next(n.split("/")[0] for n in real if n.endswith("/idx"))
+    idx, val, keys = real[f"{mod}/idx"], real[f"{mod}/val"], real[f"{mod}/keys"]
+    out_of_range = idx.clone()
+    out_of_range[-1] = 1 << 30
+    return [({**real, f"{mod}/idx": idx[:-1], f"{mod}/val": val[:-1]}, f"tensor '{mod}/idx' is I32"),
+            ({**real, f"{mod}/keys": keys + 1}, "lists other keys than the phase's"),
+            ({k: v for k, v in real.items() if k != f"{mod}/keys"}, f"missing ['{mod}/keys']"),
+            ({**real, f"{mod}/idx": out_of_range}, "topk: indices must be strictly increasing and inside the module")]
+
+
+@pytest.mark.slow
+def test_malformed_coded_updates_are_quarantined_with_reasons_and_change_nothing(tmp_path, memory_run):
+    flags = CODECS["topk"]
+    fed = DropFed(tmp_path, "fedavg", flags=flags)
+    ok(fed.serve())
+    for name in fed.names:
+        ok(fed.client(name))
+    path = fed.update("c0", 0)
+    real = dict(tensors(path))
+    for bad, reason in _malformed(real):
+        # signed with c0's own key: authenticated, but not an update the server can decode
+        path.write_bytes(_signed_update(fed, "c0", 0, bad))
+        out = ok(fed.serve())
+        assert "waiting for c0" in out and "Traceback" not in out
+        reasons = list(fed.quarantined().values())
+        assert any(reason in r for r in reasons), (reason, reasons)
+    assert len(fed.quarantined()) == 4
+    # c0's next step sends its kept update again; the phase closes on the real ones and the run is the memory one
+    assert "again" in ok(fed.client("c0"))
+    _drive(fed)
+    assert_same_run(fed.run, memory_run("fedavg", *flags))
 
 
 # -- modfl drop, step by step ------------------------------------------------------------------------------------------

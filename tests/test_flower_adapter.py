@@ -228,10 +228,10 @@ def test_a_restarted_supernode_keeps_its_residuals(tmp_path):
 
     def restart(line):
         for node, ctx in grid.contexts.items():
+            # nothing of the old context: the config (sent in the hello, which a restarted node does not get again)
+            # and the state come from the state dir
             grid.contexts[node] = Context(run_id=1, node_id=node, node_config=ctx.node_config, state=RecordDict(),
                                           run_config={})
-            # the config came in the hello, which a restarted node does not get again
-            grid.contexts[node].state[client_app.CONFIG_KEY] = ctx.state[client_app.CONFIG_KEY]
         client_app._NODES.clear()
         restarts.append(line["round"])
 

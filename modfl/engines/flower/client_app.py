@@ -27,6 +27,7 @@ require_flower()
 from flwr.app import ConfigRecord, Context, Message, RecordDict  # noqa: E402
 from flwr.clientapp import ClientApp  # noqa: E402
 
+from modfl.core.atomic import atomic_write_text  # noqa: E402
 from modfl.core.nodes import ClientData, build_node  # noqa: E402
 from modfl.core.rundir import load_tensors, save_tensors  # noqa: E402
 from modfl.core.transport import ClientNode  # noqa: E402
@@ -36,6 +37,7 @@ from modfl.errors import UserError  # noqa: E402
 STATE_KEY = "modfl-state"
 CONFIG_KEY = "modfl-config"
 STATE_FILE = "flower_client_state.safetensors"
+CONFIG_FILE = "flower_client_config.json"       # the hello's config (JSON), for a restarted SuperNode
 
 # (config hash, partition id, data root, device) -> (node, its initial state); one process may serve several nodes
 _NODES: dict[tuple, tuple[ClientNode, dict[str, torch.Tensor]]] = {}
@@ -55,13 +57,21 @@ def _node_config(context: Context) -> tuple[int, int | None, str | None, str | N
             nc.get("state-dir") or None, nc.get("device") or None)
 
 
-def _config(rec: ConfigRecord, context: Context) -> tuple[dict, str]:
-    """The federation's config: from this message (the hello) or from what the node kept of it."""
+def _config(rec: ConfigRecord, context: Context, state_dir: str | None) -> tuple[dict, str]:
+    """The federation's config: from this message (the hello), from what the node kept of it, or - a restarted
+    SuperNode, which the server does not greet again - from its state directory."""
+    cpath = Path(state_dir) / CONFIG_FILE if state_dir else None
     if "config" in rec:
         text = str(rec["config"])
         context.state[CONFIG_KEY] = ConfigRecord({"config": text})
+        if cpath is not None and not (cpath.exists() and cpath.read_text(encoding="utf-8") == text):
+            cpath.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(cpath, text)
     elif CONFIG_KEY in context.state:
         text = str(context.state[CONFIG_KEY]["config"])
+    elif cpath is not None and cpath.exists():
+        text = cpath.read_text(encoding="utf-8")
+        context.state[CONFIG_KEY] = ConfigRecord({"config": text})
     else:
         raise UserError("this node was never sent the federation's config (the server sends it in its hello); "
                         "is the ServerApp a modfl one?")
@@ -73,7 +83,7 @@ def _config(rec: ConfigRecord, context: Context) -> tuple[dict, str]:
 
 def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None]:
     pid, num, root, state_dir, device = _node_config(context)
-    config, h = _config(rec, context)
+    config, h = _config(rec, context, state_dir)
     n = int(config["run"]["clients"])
     if not 0 <= pid < n:
         raise UserError(f"partition-id {pid} is outside this federation's clients 0..{n - 1}")
