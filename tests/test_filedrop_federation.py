@@ -324,15 +324,15 @@ def test_malformed_coded_updates_are_quarantined_with_reasons_and_change_nothing
     for name in fed.names:
         ok(fed.client(name))
     path = fed.update("c0", 0)
-    real = dict(tensors(path))
+    real = {k: v.clone() for k, v in tensors(path).items()}      # not views of the file rewritten below
     for bad, reason in _malformed(real):
         # signed with c0's own key: authenticated, but not an update the server can decode
         path.write_bytes(_signed_update(fed, "c0", 0, bad))
         out = ok(fed.serve())
         assert "waiting for c0" in out and "Traceback" not in out
-        reasons = list(fed.quarantined().values())
+        reasons = [e.reason for e in list_quarantine(fed.layout)]
         assert any(reason in r for r in reasons), (reason, reasons)
-    assert len(fed.quarantined()) == 4
+    assert len(list_quarantine(fed.layout)) == 4
     # c0's next step sends its kept update again; the phase closes on the real ones and the run is the memory one
     assert "again" in ok(fed.client("c0"))
     _drive(fed)

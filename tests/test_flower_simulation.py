@@ -17,10 +17,10 @@ import modfl  # noqa: E402
 pytestmark = pytest.mark.slow
 
 
-def _mem(out: Path, rounds: int) -> Path:
+def _mem(out: Path, rounds: int, codec: dict | None = None) -> Path:
     cfg = {"run": {"name": "mem", "rounds": rounds, "clients": 4, "out": str(out), "seed": 5},
            "model": {"name": "toy"}, "strategy": {"name": "adaptive", "zeta": 2},
-           "task": {"name": "toy", "samples_per_client": 24}}
+           "task": {"name": "toy", "samples_per_client": 24}, **({"codec": codec} if codec else {})}
     return Path(modfl.train(cfg)["run_dir"])
 
 
@@ -41,8 +41,11 @@ def _metrics(d: Path):
             for ln in (d / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_flower_simulation_equals_memory_engine_and_resumes(modfl_bin, tmp_path):
-    mem2, mem3 = _mem(tmp_path / "m2", 2), _mem(tmp_path / "m3", 3)
+@pytest.mark.parametrize("codec", [None, {"up": "topk:0.05", "down": "int8:stochastic"}], ids=["plain", "codec"])
+def test_flower_simulation_equals_memory_engine_and_resumes(modfl_bin, tmp_path, codec):
+    """With a codec too: coded messages through Ray's actors, the residuals in the checkpoint's client states (pulled
+    from the nodes) and back to fresh nodes on resume, still bitwise the memory engine."""
+    mem2, mem3 = _mem(tmp_path / "m2", 2, codec), _mem(tmp_path / "m3", 3, codec)
     cfg = mem2 / "config.toml"
     s = _flower(modfl_bin, ["--config", str(cfg), "--transport", "flower", "--out", str(tmp_path / "f")])
     fl = Path(s["run_dir"])
@@ -53,6 +56,9 @@ def test_flower_simulation_equals_memory_engine_and_resumes(modfl_bin, tmp_path)
         assert (fl / f).exists(), f
     info = json.loads((fl / "checkpoints/latest.json").read_text())
     assert info["clients"], "the checkpoint holds the clients' states (pulled from the Flower nodes)"
+    if codec:
+        clients = load_file(str(fl / "checkpoints" / info["clients"]))
+        assert any(k.startswith("0/codec/residual/") for k in clients), "the nodes' residuals are in the checkpoint"
     # every tensor byte the ledger counts went through a Flower message exactly once
     rows = list(csv.DictReader((fl / "flower_messages.csv").open()))
     moved = {d: sum(int(r["tensor_bytes"]) for r in rows if r["direction"] == d and
