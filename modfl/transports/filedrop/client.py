@@ -3,9 +3,10 @@
 A step reads the server's signed configuration, builds the client node (`ClientNode`: the robot's own data, the model
 plugin, its local state), then walks the published phases in order: for a work file that names it, it applies the
 download, trains and publishes its signed update; for a broadcast that names it, it applies the tensors. It never trains
-on anything the server did not sign. The local state (the model's tensors, and which phase events were handled) is one
-safetensors file written atomically after each event, so a kill at any point resumes exactly: an event is either
-handled and recorded, or redone (training is deterministic, so a redone update has the same bytes).
+on anything the server did not sign. The local state (the model's tensors, with codecs the mirror of the server's model
+and the error-feedback residuals, and which phase events were handled) is one safetensors file written atomically after
+each event, so a kill at any point resumes exactly: an event is either handled and recorded, or redone (training is
+deterministic, so a redone update has the same bytes).
 """
 
 from __future__ import annotations
