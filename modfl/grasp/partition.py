@@ -85,7 +85,7 @@ def check_alpha(alpha: float | None, flag: str = "alpha") -> None:
     if alpha is None or isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or math.isnan(alpha) \
             or alpha <= 0:
         raise ConfigError(f"{flag} = {alpha!r}: the Dirichlet concentration must be > 0 (e.g. 0.3 for robots with "
-                          "mostly their own objects, larger for more alike ones); for the IID split use partition iid")
+                          "mostly their own objects, larger for more alike ones); for the IID split use --partition iid")
 
 
 def _family_blocks(ids: list[int], n_clients: int, k: int, rng: np.random.Generator,

@@ -24,7 +24,7 @@ from modfl.core.task import Task
 from modfl.errors import ConfigError
 from modfl.grasp.eval import SceneLoader, evaluate_frame
 from modfl.grasp.eval.predict import iter_predictions
-from modfl.grasp.partition import partition_scenes, scene_family_mix
+from modfl.grasp.partition import check_alpha, partition_scenes, read_scene_objects, scene_family_mix
 from modfl.grasp.reader import GraspNetFrames, list_scenes
 from modfl.grasp import layout
 
@@ -64,9 +64,15 @@ class GPDTask(Task, Configurable):
     # the task's parameters, declared once: flags, config keys and validation derive from these knobs
     data_root = Knob(str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)")
     synth_preset = Knob(str, "default", "synthetic benchmark preset when no --data-root is given",
-                        choices=("ci", "default", "benchmark"))
+                        choices=("ci", "default", "benchmark", "regime"))
+    synth_scenes = Knob(int, 0, "train scenes the synthetic benchmark generates (0: the preset's)", min=0, max=100)
+    synth_views = Knob(int, 0, "camera views (frames) per synthetic scene (0: the preset's); more views, more local "
+                       "steps per epoch", min=0)
     scenes_per_client = Knob(int, 0, "train scenes per client (0: all train scenes split evenly)", min=0)
-    partition = Knob(str, "iid", "client partition: iid or family (non-IID by object family)", choices=("iid", "family"))
+    partition = Knob(str, "iid", "client partition: iid, family (non-IID by object family) or objects (each robot "
+                     "mostly its own objects, Dirichlet --alpha)", choices=("iid", "family", "objects"))
+    alpha = Knob(float, 0.3, "Dirichlet concentration over objects for --partition objects (> 0; small: robots with "
+                 "their own objects, large: towards iid)")
     camera = Knob(str, layout.DEFAULT_CAMERA, "camera", choices=layout.CAMERAS)
     num_points = Knob(int, 0, "points sampled per frame (0: the model's)", min=0)
     top_k = Knob(int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1)
@@ -78,26 +84,24 @@ class GPDTask(Task, Configurable):
 
     def __init__(self, num_clients: int, seed: int, hints: dict | None = None, **knobs):
         self.configure(knobs)
-        data_root, synth_preset, scenes_per_client = self.data_root, self.synth_preset, self.scenes_per_client
+        scenes_per_client = self.scenes_per_client
         partition, camera, augment = self.partition, self.camera, self.augment
         hints = hints or {}
         self.num_points = self.num_points or int(hints.get("num_points", 20000))
         self._collate = hints.get("collate")
         # which training labels the model reads (the reader's label_format; EconomicGrasp's unless the model says)
         self.label_format = str(hints.get("label_format", "economic"))
-        if data_root:
-            self.root = Path(data_root)
-            self.source = {"data_root": str(self.root)}
-        else:
-            from modfl.grasp.synth.generate import prepare_synthetic
-            self.root = prepare_synthetic(cache_dir() / "synth", synth_preset, progress=True)
-            self.source = {"synthetic": synth_preset, "root": str(self.root)}
+        if partition == "objects":
+            check_alpha(self.alpha, "--alpha")
+        self.root, self.source = self._data_root()
         train_ids = [s for s in list_scenes(self.root) if s in layout.split_range("train")]
         if not train_ids:
             raise ConfigError(f"{self.root}: no train scenes (ids 0..99); check --data-root")
         k = scenes_per_client or max(1, len(train_ids) // num_clients)
         mix = scene_family_mix(self.root, train_ids) if partition == "family" else None
-        self.client_scenes = partition_scenes(train_ids, num_clients, k, mode=partition, seed=seed, family_mix=mix)
+        objs = read_scene_objects(self.root, train_ids) if partition == "objects" else None
+        self.client_scenes = partition_scenes(train_ids, num_clients, k, mode=partition, seed=seed, family_mix=mix,
+                                              alpha=self.alpha, scene_objects=objs)
         self._clients = [PhaseSeededFrames(GraspNetFrames(self.root, scene_ids=sc, camera=camera,
                                                           num_points=self.num_points, augment=augment, seed=seed + c,
                                                           label_format=self.label_format))
@@ -105,6 +109,16 @@ class GPDTask(Task, Configurable):
         self._eval_sets: dict[str, GraspNetFrames] = {}
         self._loader = SceneLoader(self.root, camera)
         self.partition_mode = partition
+
+    def _data_root(self) -> tuple[Path, dict]:
+        """The root the task reads and how the run records it: --data-root, else the synthetic benchmark."""
+        if self.data_root:
+            return Path(self.data_root), {"data_root": str(self.data_root)}
+        from modfl.grasp.synth.generate import prepare_synthetic
+        overrides = {"train_scenes": self.synth_scenes or None, "views": self.synth_views or None}
+        root = prepare_synthetic(cache_dir() / "synth", self.synth_preset, progress=True, **overrides)
+        return root, {"synthetic": self.synth_preset, "root": str(root),
+                      **{k: v for k, v in overrides.items() if v is not None}}
 
     @property
     def num_clients(self) -> int:
@@ -121,7 +135,8 @@ class GPDTask(Task, Configurable):
         return self._collate(samples)
 
     def describe(self) -> dict[str, Any]:
-        return {**self.source, "camera": self.camera, "partition": self.partition_mode, "contacts": self.contacts,
+        part = {"alpha": self.alpha} if self.partition_mode == "objects" else {}
+        return {**self.source, "camera": self.camera, "partition": self.partition_mode, **part, "contacts": self.contacts,
                 "client_scenes": {str(c): sc for c, sc in enumerate(self.client_scenes)}}
 
     def _eval_set(self, split: str) -> GraspNetFrames | None:
@@ -167,10 +182,14 @@ class GPDTask(Task, Configurable):
         return out
 
 
-def precheck(data_root: str = "", camera: str = "kinect", **_knobs) -> None:
+def precheck(data_root: str = "", camera: str = "kinect", partition: str = "iid", alpha: float = 0.3,
+             **_knobs) -> None:
     """A given data root is checked (layout, and the first and last frame of each scene) before training starts:
     a missing models/ or label file would otherwise fail minutes in. The synthetic benchmark is right by
-    construction. A root without any test scene cannot give the AP every run reports, so it is refused."""
+    construction. A root without any test scene cannot give the AP every run reports, so it is refused.
+    `--partition objects` with alpha <= 0 is refused before any data is generated."""
+    if partition == "objects":
+        check_alpha(alpha, "--alpha")
     if not data_root:
         return
     from modfl.grasp.rootcheck import check_root

@@ -49,6 +49,10 @@ class SynthParams:
     sdf_cells: int = 32
     camera: str = layout.DEFAULT_CAMERA
     seed: int = 0
+    # robots with their own objects: 0 = every train scene draws from all seen objects (the presets before v6's
+    # shelves); G > 0 = the seen objects are dealt to G shelves (object id % G) and train scene s draws only from
+    # shelf s % G, so scenes differ in their objects and the `objects` partition can give robots their own objects
+    shelves: int = 0
 
     def validate(self) -> "SynthParams":
         for split, n in (("train", self.train_scenes), ("test_seen", self.test_scenes)):
@@ -65,6 +69,8 @@ class SynthParams:
             raise UserError("the library needs seen objects, and similar/novel objects when test scenes are requested")
         if self.n_objects > 255:
             raise UserError(f"{self.n_objects} objects do not fit GraspNet's uint8 label images (max 255)")
+        if not 0 <= self.shelves <= self.n_seen:
+            raise UserError(f"shelves = {self.shelves}: give 0 (off) up to the {self.n_seen} seen objects")
         if self.label_points < 1 or self.width < 16 or self.height < 16:
             raise UserError("label_points must be >= 1 and the image at least 16x16")
         layout.check_camera(self.camera)
@@ -74,8 +80,16 @@ class SynthParams:
     def n_objects(self) -> int:
         return self.n_seen + self.n_similar + self.n_novel
 
+    def recorded(self) -> dict:
+        """The parameters as the manifest and the cache key hold them: a field added later is left out at its
+        off value, so every root generated before it keeps its key and its cache folder."""
+        d = dataclasses.asdict(self)
+        if d["shelves"] == 0:
+            del d["shelves"]
+        return d
+
     def key(self) -> str:
-        blob = json.dumps({"v": GENERATOR_VERSION, **dataclasses.asdict(self)}, sort_keys=True)
+        blob = json.dumps({"v": GENERATOR_VERSION, **self.recorded()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     def scene_ids(self) -> dict[str, list[int]]:
@@ -96,6 +110,10 @@ PRESETS: dict[str, SynthParams] = {
                            model_points=2000, sdf_cells=24),
     # the synthetic-benchmark spec's recommended scale
     "benchmark": SynthParams(),
+    # the regime study (suites/regime-*.toml): default's scale with 36 seen objects on 4 shelves, 100 train scenes
+    # (20 clients x 5, or 4 x 5 drawn from them) and 8 test scenes per split (48 test frames at 2 views)
+    "regime": SynthParams(n_seen=36, n_similar=6, n_novel=6, label_points=64, train_scenes=100, test_scenes=8, views=2,
+                          model_points=2000, sdf_cells=24, shelves=4),
 }
 
 
@@ -191,8 +209,10 @@ def _object_labels(p: SynthParams, root: Path, obj_id: int) -> dict:
     return _LABEL_CACHE[key]
 
 
-def _scene_objects(p: SynthParams, split: str, rng: np.random.Generator) -> list[int]:
-    if split in ("train", "test_seen"):
+def _scene_objects(p: SynthParams, split: str, rng: np.random.Generator, scene_id: int = 0) -> list[int]:
+    if split == "train" and p.shelves:
+        pool = np.arange(p.n_seen)[np.arange(p.n_seen) % p.shelves == scene_id % p.shelves]
+    elif split in ("train", "test_seen"):
         pool = np.arange(p.n_seen)
     elif split == "test_similar":
         pool = np.arange(p.n_seen, p.n_seen + p.n_similar)
@@ -231,7 +251,7 @@ def scene_stage(p: SynthParams, root: Path, split: str, scene_id: int) -> None:
 
     _seed_o3d(p.seed * 100003 + scene_id)
     rng = np.random.default_rng([p.seed, 17, scene_id])
-    chosen = _scene_objects(p, split, rng)
+    chosen = _scene_objects(p, split, rng, scene_id)
     lay = place_objects([_library_object(p, i) for i in chosen], rng)
     if not lay.obj_ids:
         raise RuntimeError(f"scene {scene_id}: no object could be placed")
@@ -387,7 +407,7 @@ def generate_root(root: Path, p: SynthParams, procs: int = 2, progress: bool = T
     p.validate()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    params = dataclasses.asdict(p)
+    params = p.recorded()
     ids = p.scene_ids()
     stages = {
         "objects": [("object", params, str(root), i, 0) for i in range(p.n_objects)],
@@ -440,7 +460,7 @@ def prepare_synthetic(cache_dir: str | Path, preset: str = "default", procs: int
     p = preset_params(preset, **overrides)
     root = Path(cache_dir) / f"synth-{preset}-{p.key()}"
     m = read_manifest(root)
-    if m is not None and m.get("key") == p.key() and m.get("params") == dataclasses.asdict(p):
+    if m is not None and m.get("key") == p.key() and m.get("params") == p.recorded():
         return root
     if root.exists():
         shutil.rmtree(root)  # a root without its manifest is a crashed run of this exact key
