@@ -51,7 +51,7 @@ def synth(
     scenes: Optional[int] = typer.Option(None, "--scenes", help="train scenes (ids 0..N-1, at most 100)"),
     views: Optional[int] = typer.Option(None, "--views", help="camera views (frames) per scene"),
     seed: int = typer.Option(0, "--seed", help="generator seed; same seed, same bytes"),
-    preset: str = typer.Option("default", "--preset", help="ci, default or benchmark"),
+    preset: str = typer.Option("default", "--preset", help="ci, default, benchmark or regime"),
     test_scenes: Optional[int] = typer.Option(None, "--test-scenes", help="scenes per test split (seen/similar/novel)"),
     procs: int = typer.Option(2, "--procs", help="worker processes"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
@@ -89,6 +89,47 @@ def labels(
 
     n = build_training_labels(root, camera=camera, overwrite=overwrite)
     typer.echo(f"{root}: wrote {n} label file(s)")
+
+
+@app.command("clients")
+def clients(
+    root: Optional[Path] = typer.Argument(None, help="dataset root (default: the synthetic benchmark of --preset)"),
+    n_clients: int = typer.Option(4, "--clients", help="number of clients (robots)"),
+    scenes_per_client: int = typer.Option(0, "--scenes-per-client", help="train scenes per client (0: all, evenly)"),
+    partition: str = typer.Option("iid", "--partition", help="iid, family or objects"),
+    alpha: float = typer.Option(0.3, "--alpha", help="Dirichlet concentration for --partition objects (> 0)"),
+    seed: int = typer.Option(0, "--seed", help="the run's seed (the partition follows it)"),
+    preset: str = typer.Option("default", "--preset", help="synthetic preset when no ROOT is given"),
+    png: Path = typer.Option(Path("client_objects.png"), "--png", help="where the histogram plot goes"),
+) -> None:
+    """Show which objects each client's scenes hold under a partition, as `modfl train` deals them, and plot it."""
+    from modfl.grasp import layout
+    from modfl.grasp.partition import object_histograms, object_skew, partition_scenes, read_scene_objects, \
+        scene_family_mix
+    from modfl.grasp.partition_plot import plot_client_objects
+    from modfl.grasp.reader import list_scenes
+
+    if root is None:
+        from modfl.grasp.synth.generate import prepare_synthetic
+        from modfl.grasp.task import cache_dir
+        root = prepare_synthetic(cache_dir() / "synth", preset, progress=True)
+    train = [s for s in list_scenes(root) if s in layout.split_range("train")]
+    if not train:
+        raise DataError(f"{root}: no train scenes (ids 0..99)")
+    k = scenes_per_client or max(1, len(train) // max(1, n_clients))
+    objs = read_scene_objects(root, train)
+    mix = scene_family_mix(root, train) if partition == "family" else None
+    parts = partition_scenes(train, n_clients, k, mode=partition, seed=seed, family_mix=mix, alpha=alpha,
+                             scene_objects=objs)
+    ids, h = object_histograms(parts, objs)
+    for c, sc in enumerate(parts):
+        top = sorted(range(len(ids)), key=lambda j: (-h[c, j], ids[j]))[:5]
+        typer.echo(f"client {c}: scenes {sc}; {int((h[c] > 0).sum())} of {len(ids)} objects; most held: "
+                   + ", ".join(f"{ids[j]} ({h[c, j]})" for j in top))
+    label = f"{partition}" + (f" alpha={alpha:g}" if partition == "objects" else "")
+    out = plot_client_objects(parts, objs, png, title=f"{root.name}: {n_clients} x {k} scenes, {label}, seed {seed}")
+    typer.echo(f"object skew {object_skew(parts, objs):.3f} (mean total variation from the pooled objects; "
+               f"0 = alike, {1 - 1 / n_clients:.2f} = disjoint); plot: {out}")
 
 
 PLUGIN = CommandSpec(name="data", description="GraspNet-format data: check a root, synthesise one", typer_app=app)
