@@ -83,10 +83,10 @@ def test_table_markdown_csv_and_default_budget(suite_dir):
     assert rows["t1"].compute_s == pytest.approx((11.0, math.sqrt(2)))
     md = to_markdown(rep)
     assert md.splitlines()[0] == ("| method | seeds | Seen AP | Similar AP | Novel AP | Overall AP | comm. GB | comp. s "
-                                  "| overall AP @ 0.15 GB |")
-    assert "| t1 | 2 | 32.00 ± 2.83 | 22.00 ± 2.83 | 12.00 ± 2.83 | 22.00 ± 2.83 | 0.2 | 11.0 ± 1.4 | 17.00 ± 2.83 |" in md
-    assert "| a2 | 2 | 22.00 ± 2.83 | 21.00 ± 1.41 | 17.00 ± 4.24 | 20.00 ± 2.83 | 0.15 | 10.0 ± 0.0 | 20.00 ± 2.83 |" in md
-    assert "| iso | 2 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 0 | 10.0 ± 0.0 | 6.00 ± 1.41 |" in md
+                                  "| overall AP @ 0.15 GB | overall AP last-3 mean |")
+    assert "| t1 | 2 | 32.00 ± 2.83 | 22.00 ± 2.83 | 12.00 ± 2.83 | 22.00 ± 2.83 | 0.2 | 11.0 ± 1.4 | 17.00 ± 2.83 | 17.00 ± 2.83 |" in md
+    assert "| a2 | 2 | 22.00 ± 2.83 | 21.00 ± 1.41 | 17.00 ± 4.24 | 20.00 ± 2.83 | 0.15 | 10.0 ± 0.0 | 20.00 ± 2.83 | 20.00 ± 2.83 |" in md
+    assert "| iso | 2 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 6.00 ± 1.41 | 0 | 10.0 ± 0.0 | 6.00 ± 1.41 | 4.75 ± 1.06 |" in md
     # a2 leads t1 by 3 AP at 0.15 GB; the stds add to 5.66, so the lead is within the spread
     assert "a2 leads with overall AP 20.00 ± 2.83 over 2 seed(s); runner-up t1 17.00 ± 2.83, gap 3.00" in rep.verdict
     assert "within the seed spread" in rep.verdict

@@ -119,14 +119,19 @@ def report(
     metric: Optional[str] = typer.Option(None, "--metric", help="metric to report (default: the task's headline metric)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="write the PNG plots"),
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON on stdout"),
+    reference: str = typer.Option("t1", "--reference", help="across cells: the method the others are a fraction of"),
 ) -> None:
     """Table I over seeds (mean ± std), communication GB, computation seconds, and the winner at equal
-    communication; writes table.md, table.csv, runs.csv and plots/."""
+    communication; writes table.md, table.csv, runs.csv and plots/. Two or more suite directories (cells): one
+    table per cell plus a summary against --reference (cells.md, cells.csv, plots/cells.png)."""
     from modfl.core.rundir import atomic_write_text
+    from modfl.reporting.cells import is_cells
     from modfl.reporting.report import build_report, group_by_method, headers, per_run_csv, table_cells, to_csv, \
         to_markdown
     from modfl.reporting.runload import find_runs
 
+    if is_cells(paths):
+        return _report_cells(paths, out_dir, budget_gb, metric, plots, as_json, reference)
     runs = find_runs(list(paths))
     order = None
     if len(paths) == 1 and (paths[0] / "suite.json").is_file():
@@ -144,18 +149,7 @@ def report(
         from modfl.reporting.report_plots import write_report_plots
         written = write_report_plots(group_by_method(runs, order), rep, out_dir / "plots")
     if as_json:
-        import sys
-        sys.stdout.write(json.dumps({
-            "metric": rep.metric, "splits": rep.splits, "headline_split": rep.headline_split, "budget_gb": None if rep.budget_bytes is None
-            else rep.budget_bytes / 1e9, "verdict": rep.verdict,
-            "rows": [{"method": r.method, "seeds": r.seeds, "unfinished": r.unfinished,
-                      "splits": {s: {"mean": m, "std": sd} for s, (m, sd) in r.splits.items()},
-                      "gb": {"mean": r.gb[0], "std": r.gb[1]},
-                      "compute_s": {"mean": r.compute_s[0], "std": r.compute_s[1]},
-                      "at_budget": None if r.at_budget is None else {"mean": r.at_budget[0], "std": r.at_budget[1],
-                                                                     "values": r.at_budget_values}}
-                     for r in rep.rows]}) + "\n")
-        return
+        return _report_json(rep)
     t = Table(title=f"{len(runs)} runs, {rep.metric} (mean ± std over seeds)")
     for i, h in enumerate(headers(rep)):
         t.add_column(escape(h), justify="left" if i == 0 else "right")
@@ -165,6 +159,54 @@ def report(
     out.print(escape(rep.verdict[0].upper() + rep.verdict[1:]) + ".", highlight=False)
     out.print(f"wrote {escape(str(out_dir))}/table.md, table.csv, runs.csv"
               + (f" and {len(written)} plots in plots/" if written else ""), highlight=False)
+
+
+def _report_json(rep) -> None:
+    """`modfl report --json`: the report on stdout."""
+    import sys
+    sys.stdout.write(json.dumps({
+        "metric": rep.metric, "splits": rep.splits, "headline_split": rep.headline_split, "budget_gb": None if rep.budget_bytes is None
+        else rep.budget_bytes / 1e9, "verdict": rep.verdict,
+        "rows": [{"method": r.method, "seeds": r.seeds, "unfinished": r.unfinished,
+                  "splits": {s: {"mean": m, "std": sd} for s, (m, sd) in r.splits.items()},
+                  "gb": {"mean": r.gb[0], "std": r.gb[1]},
+                  "compute_s": {"mean": r.compute_s[0], "std": r.compute_s[1]},
+                  "at_budget": None if r.at_budget is None else {"mean": r.at_budget[0], "std": r.at_budget[1],
+                                                                 "values": r.at_budget_values},
+                  "last3": None if r.last is None else {"mean": r.last[0], "std": r.last[1],
+                                                        "values": r.last_values}}
+                 for r in rep.rows]}) + "\n")
+
+
+def _report_cells(paths: list[Path], out_dir: Optional[Path], budget_gb: Optional[float], metric: Optional[str],
+                  plots: bool, as_json: bool, reference: str) -> None:
+    """`modfl report CELL_DIR CELL_DIR ...` (modfl.reporting.cells): a table per cell and the cross-cell summary."""
+    import dataclasses
+    import sys
+
+    from modfl.reporting.cells import load_cells, write_cells_report
+    from modfl.reporting.report import fmt_ms
+    cells = load_cells(paths, budget_gb=budget_gb, metric=metric)
+    out_dir = out_dir or Path("report")
+    rows, written = write_cells_report(cells, out_dir, plots=plots, reference=reference)
+    if as_json:
+        sys.stdout.write(json.dumps({"reference": reference, "cells": [c.name for c in cells],
+                                     "verdicts": {c.name: c.report.verdict for c in cells},
+                                     "rows": [dataclasses.asdict(r) for r in rows]}) + "\n")
+        return
+    rep = cells[0].report
+    t = Table(title=f"{len(cells)} cells, {rep.headline_split} {rep.metric} against {reference} (mean ± std over seeds)")
+    for h in ("cell", "method", "seeds", "last-3 mean", f"/ {reference} (compute)", "", "@ budget",
+              f"/ {reference} (comm.)", " "):
+        t.add_column(escape(h))
+    for r in rows:
+        t.add_row(*[escape(x) for x in (
+            r.cell, r.method, str(r.seeds), fmt_ms(*r.last), fmt_ms(*r.frac_compute, ".3f"), r.verdict_compute,
+            fmt_ms(*r.at_budget) if r.at_budget else "-", fmt_ms(*r.frac_comm, ".3f") if r.frac_comm else "-",
+            r.verdict_comm)])
+    out.print(t)
+    out.print(f"wrote {escape(str(out_dir))}/cells.md, cells.csv and one table per cell in {escape(str(out_dir))}/<cell>/"
+              + (f"; {len(written)} plots" if written else ""), highlight=False)
 
 
 EXPERIMENT = CommandSpec(name="experiment", description="Run a suite of methods x seeds, resumable (docs/experiments.md)",

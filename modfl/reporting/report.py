@@ -13,6 +13,12 @@ default budget is the largest one every communicating method reached: the minimu
 evaluation's bytes (methods that send nothing, like iso, do not lower it). The winner is the method with the highest
 mean of the headline split's metric at the budget; its lead is "within the spread" when the ±1 std intervals of the winner and the runner-up overlap
 (gap < std_winner + std_runner_up).
+
+Last-3 mean: beside each run's final value, the mean of its last LAST_N evaluations of the trained model (fewer when
+it has fewer), a less noisy end point: one run's successive evaluations of a few dozen test frames differ by several
+AP. A suite that evaluates at matching local compute (t1 every 2k rounds, the two-phase methods every k) makes those
+evaluations match across methods. The Table I columns and the equal-communication verdict use the final value and
+the interpolated curve as before; the cross-cell summary (`modfl.reporting.cells`) ranks on the last-3 mean.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from modfl.errors import UserError
 from modfl.reporting.runload import RunRecord, runs_vocabulary
 
 GB = 1e9
+LAST_N = 3          # evaluations averaged by the "last-3 mean"
 
 
 def mean_std(xs: Sequence[float]) -> tuple[float, float | None]:
@@ -102,6 +109,8 @@ class MethodRow:
     unfinished: int
     at_budget: tuple[float, float | None] | None = None
     at_budget_values: list[float] | None = None
+    last: tuple[float, float | None] | None = None        # the headline split's last-3 mean, mean ± std over seeds
+    last_values: list[float] | None = None
 
 
 def _final(run: RunRecord, key: str) -> float:
@@ -109,6 +118,15 @@ def _final(run: RunRecord, key: str) -> float:
     if not last:
         return math.nan
     return max(last, key=lambda e: (e.round, e.bytes_cum)).values[key]
+
+
+def last_mean(run: RunRecord, key: str, n: int = LAST_N) -> float:
+    """The mean of `key` over the run's last `n` evaluations of a trained model (round >= 0); NaN when there is none."""
+    pts = sorted((e.round, e.bytes_cum, e.values[key]) for e in run.evals if key in e.values and e.round >= 0)
+    if not pts:
+        return math.nan
+    tail = pts[-n:]
+    return sum(v for _, _, v in tail) / len(tail)
 
 
 def default_budget(groups: dict[str, list[RunRecord]], key: str) -> float | None:
@@ -162,6 +180,8 @@ def build_report(runs: Sequence[RunRecord], *, budget_gb: float | None = None, m
             gb=mean_std([r.bytes_total / GB for r in rs]),
             compute_s=mean_std([r.compute_s_mean for r in rs]),
             unfinished=sum(not r.finished for r in rs))
+        row.last_values = [last_mean(r, okey) for r in rs]
+        row.last = mean_std([v for v in row.last_values if v == v])
         if budget is not None:
             vals = [value_at(r, okey, budget) for r in rs]
             row.at_budget_values = vals
@@ -201,6 +221,7 @@ def headers(rep: Report) -> list[str]:
     h = ["method", "seeds"] + [f"{s.capitalize()} {rep.metric}" for s in rep.splits] + ["comm. GB", "comp. s"]
     if rep.budget_bytes is not None:
         h.append(f"{rep.headline_split} {rep.metric} @ {rep.budget_bytes / GB:.4g} GB")
+    h.append(f"{rep.headline_split} {rep.metric} last-{LAST_N} mean")
     return h
 
 
@@ -212,6 +233,7 @@ def table_cells(rep: Report) -> list[list[str]]:
         cells += [_fmt_gb(*r.gb), fmt_ms(*r.compute_s, ".1f")]
         if rep.budget_bytes is not None:
             cells.append(fmt_ms(*r.at_budget) if r.at_budget else "-")
+        cells.append(fmt_ms(*r.last) if r.last else "-")
         out.append(cells)
     return out
 
@@ -234,7 +256,8 @@ def to_csv(rep: Report) -> str:
     for s in rep.splits:
         cols += [f"{s}_{rep.metric}_mean", f"{s}_{rep.metric}_std"]
     cols += ["gb_mean", "gb_std", "compute_s_mean", "compute_s_std", "budget_gb",
-             f"{rep.headline_split}_{rep.metric}_at_budget_mean", f"{rep.headline_split}_{rep.metric}_at_budget_std"]
+             f"{rep.headline_split}_{rep.metric}_at_budget_mean", f"{rep.headline_split}_{rep.metric}_at_budget_std",
+             f"{rep.headline_split}_{rep.metric}_last{LAST_N}_mean", f"{rep.headline_split}_{rep.metric}_last{LAST_N}_std"]
     w.writerow(cols)
     for r in rep.rows:
         row = [r.method, " ".join(str(s) for s in r.seeds), r.unfinished]
@@ -243,6 +266,7 @@ def to_csv(rep: Report) -> str:
         row += [_num(r.gb[0]), _num(r.gb[1]), _num(r.compute_s[0]), _num(r.compute_s[1]),
                 _num(None if rep.budget_bytes is None else rep.budget_bytes / GB)]
         row += [_num(r.at_budget[0]), _num(r.at_budget[1])] if r.at_budget else ["", ""]
+        row += [_num(r.last[0]), _num(r.last[1])] if r.last else ["", ""]
         w.writerow(row)
     return buf.getvalue()
 
@@ -252,11 +276,13 @@ def per_run_csv(runs: Sequence[RunRecord], rep: Report) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["method", "seed", "finished", "run_dir"] + [f"{s}_{rep.metric}" for s in rep.splits]
-               + ["gb", "compute_s_mean", f"{rep.headline_split}_{rep.metric}_at_budget"])
+               + ["gb", "compute_s_mean", f"{rep.headline_split}_{rep.metric}_at_budget",
+                  f"{rep.headline_split}_{rep.metric}_last{LAST_N}"])
     okey = f"{rep.headline_split}/{rep.metric}"
     for r in sorted(runs, key=lambda r: (r.method, r.seed)):
         w.writerow([r.method, r.seed, int(r.finished), str(r.path)]
                    + [_num(_final(r, f"{s}/{rep.metric}")) for s in rep.splits]
                    + [_num(r.bytes_total / GB), _num(r.compute_s_mean),
-                      _num(None if rep.budget_bytes is None else value_at(r, okey, rep.budget_bytes))])
+                      _num(None if rep.budget_bytes is None else value_at(r, okey, rep.budget_bytes)),
+                      _num(last_mean(r, okey))])
     return buf.getvalue()
