@@ -59,6 +59,7 @@ def test_summary_fractions_and_verdicts_at_equal_compute_and_communication(cells
     sd = math.sqrt(2)
     iid_a2, obj_a2, iid_t1 = rows[("iid", "a2")], rows[("objects", "a2")], rows[("iid", "t1")]
     assert iid_t1.last == pytest.approx((21.0, sd)) and iid_t1.frac_compute[0] == pytest.approx(1.0)
+    assert iid_t1.verdict_compute == iid_t1.verdict_comm == "reference"
     assert iid_a2.last == pytest.approx((11.0, sd)) and iid_a2.final == pytest.approx((12.0, sd))
     assert iid_a2.frac_compute == pytest.approx((11 / 21, sd / 21))
     assert iid_a2.verdict_compute == "loses to"                          # gap 10 > 2 sqrt(2)

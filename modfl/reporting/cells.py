@@ -121,8 +121,11 @@ def summarize(cells: Sequence[Cell], reference: str = REFERENCE) -> list[CellRow
                 at = row.at_budget
                 frac_comm = _fraction(row.at_budget_values, ref_comm[0])
                 v_comm = _verdict(*at, *ref_comm)
+            v_compute = _verdict(*last, *ref_last)
+            if method == reference:
+                v_compute = v_comm = "reference"
             out.append(CellRow(cell.name, method, len(rs), row.splits[rep.headline_split], last,
-                               _fraction(lasts, ref_last[0]), at, frac_comm, _verdict(*last, *ref_last), v_comm))
+                               _fraction(lasts, ref_last[0]), at, frac_comm, v_compute, v_comm))
     return out
 
 
