@@ -41,6 +41,7 @@ def test_train_scenes_draw_from_their_shelf_only():
     assert all(o < p.n_seen for o in seen)
 
 
+@pytest.mark.slow
 def test_a_shelved_root_on_disk(tmp_path):
     pytest.importorskip("open3d")
     from modfl.grasp import layout

@@ -42,6 +42,7 @@ def test_alpha_not_above_zero_is_refused_in_one_line_before_any_data(alpha, tmp_
     spec.precheck(partition="iid", alpha=alpha)                             # alpha means nothing to iid
 
 
+@pytest.mark.slow
 def test_synth_views_and_scenes_render_a_bigger_root(tmp_path, monkeypatch):
     monkeypatch.setenv("MODFL_CACHE", str(tmp_path / "cache"))
     task = _task(2, synth_preset="ci", synth_views=3, synth_scenes=4, scenes_per_client=2)

@@ -85,6 +85,7 @@ def test_write_cells_report_tables_summary_csv_and_figure(cells, tmp_path):
     assert (out / "plots" / "cells.png").read_bytes()[:4] == b"\x89PNG" and out / "plots" / "cells.png" in written
 
 
+@pytest.mark.slow
 def test_the_cli_reports_across_cells_and_refuses_a_cell_without_the_reference(cells, tmp_path):
     import subprocess
     import sys
