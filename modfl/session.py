@@ -10,6 +10,8 @@ re-run. Layout:
     [strategy]  name, <the strategy's declared parameters>
     [task]      name, <the task's declared knobs>
     [transport] <the transport's declared options>
+    [codec]     up, down, policy (docs/architecture.md, "Codecs")
+    [aggregate] rule (docs/architecture.md, "Robust aggregation")
 
 Every entry point - `modfl train` on any transport, `modfl drop serve`, Flower's simulation and deployment ServerApp,
 `modfl.train()` and every resume - goes through `launch`, so one bad config gets one message wherever it is given.
@@ -27,7 +29,8 @@ from typing import Any, Mapping
 import torch
 
 from modfl.core import plugins
-from modfl.core.checks import check_device, check_writable_dir
+from modfl.core.checks import check_device, check_writable_dir, mem_available
+from modfl.core.aggregator import parse_aggregator
 from modfl.core.codecspec import parse_codecs
 from modfl.core.federation import Federation, Hooks
 from modfl.core.locks import lock_dir, unlock_dir
@@ -35,13 +38,14 @@ from modfl.core.nodes import build_task, knobs, make_node, run_codecs
 from modfl.core.params import Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
-from modfl.core.runparams import (CODEC_FLAGS, CODEC_PARAMS, DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
+from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, TABLE_FLAGS,
+                                  DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
 from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
-SECTIONS = ("run", "model", "strategy", "task", "transport", "codec")
+SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate")
 # keys of `flags` that name plugins rather than run parameters
 PLUGIN_FLAGS = ("model", "strategy", "preset")
 
@@ -66,7 +70,7 @@ def _file_layers(config_file: Path | None, data: Mapping[str, Any] | None) -> tu
         unknown = [k for k in data if k not in base]
         if unknown:
             raise ConfigError(f"{config_file}: unknown section(s) {', '.join(unknown)}; "
-                              "allowed: [run], [model], [strategy], [task], [transport], [codec]")
+                              "allowed: " + ", ".join(f"[{s}]" for s in SECTIONS))
         for sec, vals in data.items():
             if not isinstance(vals, dict):
                 raise ConfigError(f"{config_file}: {sec} must be a table ([{sec}])")
@@ -103,7 +107,8 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     preset = check_preset(mspec, flags.get("preset") or base["model"].get("preset"))
     trspec_file = plugins.load("transports", str(base["run"].get("transport") or RUN_PARAM["transport"].default))
     for sec, params in (("run", RUN_PARAMS), ("model", mspec.params), ("strategy", sspec.params),
-                        ("task", tspec.params), ("transport", trspec_file.params), ("codec", CODEC_PARAMS)):
+                        ("task", tspec.params), ("transport", trspec_file.params), ("codec", CODEC_PARAMS),
+                        ("aggregate", AGGREGATE_PARAMS)):
         check_file_types(params, base[sec], f"{where_file} [{sec}]")
     run_given = {**tspec.run_defaults, **base["run"]}
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
@@ -124,6 +129,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "task": {"name": tspec.name, **resolve_params(tspec.params, given["task"], f"task {tspec.name}")},
         "transport": resolve_params(trspec.params, given["transport"], f"transport {trspec.name}"),
         "codec": resolve_codec(base["codec"], flags, where_file),
+        "aggregate": resolve_aggregate(base["aggregate"], flags, where_file),
     }
 
 
@@ -135,6 +141,21 @@ def resolve_codec(given: Mapping[str, Any], flags: Mapping[str, Any], where: str
     codec = resolve_params(CODEC_PARAMS, table, f"{where} [codec]")
     parse_codecs(codec)
     return codec
+
+
+def resolve_aggregate(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
+    """The `[aggregate]` table: the file's `rule`, then `--aggregate`; parsed now, so a bad spec is refused before
+    anything is built."""
+    table = dict(given)
+    table.update({key: flags[flag] for flag, key in AGGREGATE_FLAGS.items() if flags.get(flag) is not None})
+    aggregate = resolve_params(AGGREGATE_PARAMS, table, f"{where} [aggregate]")
+    parse_aggregator(aggregate["rule"])
+    return aggregate
+
+
+def run_aggregator(config: Mapping[str, Any]):
+    """The run's aggregation rule (the mean for a config without an [aggregate] table)."""
+    return parse_aggregator((config.get("aggregate") or {}).get("rule"))
 
 
 def resolve_config_dict(data: Mapping[str, Any]) -> dict:
@@ -253,7 +274,7 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
-            codecs=self.codecs)
+            codecs=self.codecs, aggregator=run_aggregator(config))
 
     def _transport(self, ctx: TransportContext, link: Any):
         """(transport, {client: samples}) in the one call form of the transport's kind."""
@@ -277,24 +298,13 @@ class Assembled:
         return spec.factory(nodes, replace(ctx, client_samples=samples), **opts), samples
 
 
-def _mem_available() -> int | None:
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
 def check_memory(clients: int, state: Mapping[str, torch.Tensor], available: int | None = None,
                  copies: int = 1) -> None:
     """In-process clients each hold a copy of the model state (`copies` of it with codecs: the mirror of the
     server's model, error-feedback residuals): refuse a federation whose states alone would take more than 80 % of
     the memory available now, before building any (the kernel's OOM killer gives no message)."""
     need = clients * copies * sum(t.numel() * t.element_size() for t in state.values())
-    available = _mem_available() if available is None else available
+    available = mem_available() if available is None else available
     if available is not None and need > 0.8 * available:
         raise ConfigError(f"{clients} in-process clients need {need / 1e9:.1f} GB for their model states, more than "
                           f"80 % of the {available / 1e9:.1f} GB available; use fewer --clients, or a transport whose "
@@ -309,6 +319,9 @@ def identity(config: Mapping[str, Any]) -> dict:
     codec = config.get("codec") or {}
     if any(codec.get(k) not in (None, "", "none") for k in ("up", "down", "policy")):
         out["codec"] = codec        # only then: a run without codecs keeps the identity (and hash) it always had
+    aggregate = config.get("aggregate") or {}
+    if aggregate.get("rule") not in (None, "", "mean"):
+        out["aggregate"] = aggregate    # likewise: a run with the mean keeps its identity
     return out
 
 
@@ -394,10 +407,8 @@ def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, A
     if flags.get("preset") and flags["preset"] != stored["model"].get("preset"):
         raise ConfigError(f"--resume {rd.path}: that run used preset {stored['model'].get('preset')!r}; "
                           "the preset cannot change on resume")
-    stored_codec = stored.get("codec") if isinstance(stored.get("codec"), dict) else {}
     changed = {k: RUN_PARAM[k].coerce(v, f"--resume {rd.path}") if k in RUN_PARAM else v for k, v in flags.items()
-               if v is not None and k not in PLUGIN_FLAGS and
-               (stored_codec.get(CODEC_FLAGS[k], "none") if k in CODEC_FLAGS else stored["run"].get(k)) != v}
+               if v is not None and k not in PLUGIN_FLAGS and _stored_value(stored, k) != v}
     bad = sorted(set(changed) - RESUME_MUTABLE)
     if bad or extra:
         names = [f"--{k.replace('_', '-')}" for k in [*bad, *extra]]
@@ -413,6 +424,16 @@ def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, A
     if "transport" in changed and changed["transport"] != stored["run"].get("transport"):
         config = with_transport(config, changed["transport"])
     return config
+
+
+def _stored_value(stored: Mapping[str, Any], flag: str) -> Any:
+    """What a stored config.toml says for a flag: a [run] key, or a key of the table the flag sets (its default
+    when the table or key is absent)."""
+    if flag not in TABLE_FLAGS:
+        return stored["run"].get(flag)
+    table, key, default = TABLE_FLAGS[flag]
+    section = stored.get(table) if isinstance(stored.get(table), dict) else {}
+    return section.get(key, default)
 
 
 def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any],

@@ -70,6 +70,32 @@ class UpdateRejected(UserError):
     """A client update does not match what the phase asked for (keys, shapes, dtype, finiteness)."""
 
 
+def check_update(cid: int, num_samples: int, update: Mapping[str, torch.Tensor], keys: Sequence[str],
+                 shapes: Mapping[str, tuple], dtypes: Mapping[str, torch.dtype]) -> None:
+    """Refuse an update whose sample count, keys, shapes or dtypes are not the phase's (every aggregation rule
+    checks its input through this one function, before the rule sees it)."""
+    if not isinstance(num_samples, int) or num_samples <= 0:
+        raise UpdateRejected(f"client {cid}: sample count must be a positive integer, got {num_samples!r}")
+    missing = [k for k in keys if k not in update]
+    extra = [k for k in update if k not in shapes]
+    if missing or extra:
+        raise UpdateRejected(
+            f"client {cid}: update keys do not match the phase (missing {missing[:3]}, unexpected {extra[:3]})")
+    for k in keys:
+        t = update[k]
+        if tuple(t.shape) != shapes[k]:
+            raise UpdateRejected(f"client {cid}: tensor {k} has shape {tuple(t.shape)}, expected {shapes[k]}")
+        if t.dtype != dtypes[k]:
+            raise UpdateRejected(f"client {cid}: tensor {k} has dtype {t.dtype}, expected {dtypes[k]}")
+
+
+def check_finite(cid: int, keys: Sequence[str], sq: Mapping[str, float]) -> None:
+    """Refuse an update with a NaN/Inf (or values whose squares overflow float32) from its per-key squared norms."""
+    for k in keys:
+        if not sq[k] <= _SQ_MAX:
+            raise UpdateRejected(f"client {cid}: tensor {k} contains NaN/Inf or values too large to average")
+
+
 @dataclass
 class AggregateResult:
     update: dict[str, torch.Tensor]           # G per key (the weighted mean update)
@@ -78,6 +104,9 @@ class AggregateResult:
     weights: dict[int, float]                 # normalised k_c
     key_sq_norm_weighted: dict[str, float] = field(default_factory=dict)   # sum_c k_c ||dw_{c,k}||^2 (normalised k_c)
     key_sq_norm_mean: dict[str, float] = field(default_factory=dict)       # (1/n) sum_c ||dw_{c,k}||^2
+    #: what a rule other than the mean reports about the phase (clipped / selected clients, its bound), for the
+    #: phase's metrics line; empty for the mean
+    info: dict = field(default_factory=dict)
 
 
 class UpdateAccumulator:
@@ -167,9 +196,7 @@ class UpdateAccumulator:
         # anything is accumulated, so a rejected update leaves the sums untouched
         sqs, small = self._norms.with_small([update[k] for k in self._norm_keys])
         sq = dict(zip(self._norm_keys, sqs))
-        for k in self.keys:
-            if not sq[k] <= _SQ_MAX:
-                raise UpdateRejected(f"client {client_id}: tensor {k} contains NaN/Inf or values too large to average")
+        check_finite(client_id, self.keys, sq)
         for k in self.keys:
             self._sqw[k] += a * sq[k]
             self._sq[k] += sq[k]
@@ -222,19 +249,7 @@ class UpdateAccumulator:
         self._pending.clear()
 
     def _check(self, cid: int, num_samples: int, update: Mapping[str, torch.Tensor]) -> None:
-        if not isinstance(num_samples, int) or num_samples <= 0:
-            raise UpdateRejected(f"client {cid}: sample count must be a positive integer, got {num_samples!r}")
-        missing = [k for k in self.keys if k not in update]
-        extra = [k for k in update if k not in self._shape]
-        if missing or extra:
-            raise UpdateRejected(
-                f"client {cid}: update keys do not match the phase (missing {missing[:3]}, unexpected {extra[:3]})")
-        for k in self.keys:
-            t = update[k]
-            if tuple(t.shape) != self._shape[k]:
-                raise UpdateRejected(f"client {cid}: tensor {k} has shape {tuple(t.shape)}, expected {self._shape[k]}")
-            if t.dtype != self._dtype[k]:
-                raise UpdateRejected(f"client {cid}: tensor {k} has dtype {t.dtype}, expected {self._dtype[k]}")
+        check_update(cid, num_samples, update, self.keys, self._shape, self._dtype)
 
     def finalize(self) -> AggregateResult:
         if not self._weights:

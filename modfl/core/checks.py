@@ -113,3 +113,15 @@ def not_a_folder(path: str | Path) -> str:
     "is a symlink loop, not a folder"."""
     kind = describe_path(path)
     return kind if kind.startswith("does not exist") or kind.startswith("cannot") else f"{kind}, not a folder"
+
+
+def mem_available() -> int | None:
+    """The bytes the kernel says can be allocated now (MemAvailable), None where /proc/meminfo cannot say."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from modfl.core.accumulator import UpdateAccumulator, similarity_keys
+from modfl.core.accumulator import similarity_keys
+from modfl.core.aggregator import MEAN, Aggregation, Aggregator, check_phase
 from modfl.core.codec import CodecMap, Codecs
 from modfl.core.coding import KeySpace, ServerCoding
 from modfl.core.interrupts import uninterrupted
@@ -58,8 +59,11 @@ class Federation:
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
                  hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
                  client_samples: dict[int, int] | None = None, threads: int | None = None,
-                 codecs: Codecs | None = None):
+                 codecs: Codecs | None = None, aggregator: Aggregator | None = None):
         self.model = model
+        # the rule that turns a phase's accepted updates into the global change (core/aggregator.py); the mean
+        # (UpdateAccumulator) unless the run names another
+        self.aggregator = aggregator or MEAN
         self.threads = threads          # the run's thread count, recorded in checkpoints (a resume reuses it)
         self.run_id: str | None = None  # drawn at the first checkpoint; binds the run's files (core/integrity.py)
         self.task = task
@@ -101,8 +105,15 @@ class Federation:
         (or key, or client) is refused before the untrained-model evaluation and before anything is trained."""
         import copy
         probe = copy.deepcopy(self.strategy)
-        plan_phase(self.ctx, probe.begin_round(self.state.next_round),
-                   where=f"strategy {self.strategy.label()}, round {self.state.next_round}")
+        plan = plan_phase(self.ctx, probe.begin_round(self.state.next_round),
+                          where=f"strategy {self.strategy.label()}, round {self.state.next_round}")
+        self._check_aggregation(self.state.next_round, plan)
+
+    def _check_aggregation(self, r: int, plan: PhasePlan) -> None:
+        """The rule can aggregate this phase (enough participants; a rule that holds the updates: enough memory)."""
+        if plan.upload:
+            check_phase(self.aggregator, len(plan.clients), self.global_state, plan.upload,
+                        f"round {r} phase {plan.phase.name}")
 
     # -- the loop -----------------------------------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -138,6 +149,7 @@ class Federation:
                 self.state.stopped = (f"budget: round {r} phase {phase.name} would move {cost / 1e9:.4f} "
                                       f"GB, exceeding the {self.budget_bytes / 1e9:g} GB budget")
                 return False
+            self._check_aggregation(r, plan)
             if self.hooks.phase_start:
                 self.hooks.phase_start(r, pi, phase, len(plan.clients))
             t0 = time.perf_counter()
@@ -153,6 +165,8 @@ class Federation:
                 "wall_s": time.perf_counter() - t0,
                 "compute_s": sum(m.get("seconds", 0.0) for m in result.client_metrics.values()),
             }
+            if result.aggregate:
+                line["aggregate"] = result.aggregate      # a rule other than the mean: who was clipped / selected
             self._log(line)
             if self.hooks.phase_end:
                 self.hooks.phase_end(line)
@@ -213,15 +227,16 @@ class Federation:
                    v.shape == self.global_state[k].shape else v for k, v in upd.items()}
         return upd, counted
 
-    def _accumulator(self, phase: Phase, up_keys: Sequence[str]) -> UpdateAccumulator:
+    def _accumulator(self, phase: Phase, up_keys: Sequence[str], clients: int) -> Aggregation:
         groups: dict[str, list[str]] = {}
         for k in up_keys:
             groups.setdefault(self.key_module[k], []).append(k)
-        return UpdateAccumulator(groups, self.global_state, similarity=phase.similarity, weighting=phase.weighting,
-                                 similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
+        return self.aggregator.start(groups, self.global_state, similarity=phase.similarity,
+                                     weighting=phase.weighting, clients=clients,
+                                     similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
 
     def _receive(self, r: int, pi: int, phase: Phase, work: PhaseWork, clients: Sequence[int], up_keys: Sequence[str],
-                 acc: UpdateAccumulator | None) -> tuple[int, dict[int, dict[str, float]], list[int]]:
+                 acc: Aggregation | None) -> tuple[int, dict[int, dict[str, float]], list[int]]:
         """Run the phase on the transport and take its replies in client-id order: check each client's sample count,
         stream its update into `acc` and count its bytes. Returns (bytes up, metrics per client, who answered)."""
         bytes_up = 0
@@ -258,7 +273,7 @@ class Federation:
         uplink = self.coding.uplink(plan.trained) if self.coding is not None else CodecMap()
         work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
                          phase.local_epochs, phase.upload_values, upload_layout=self.space.layout(up_keys, uplink))
-        acc = self._accumulator(phase, up_keys) if up_keys else None
+        acc = self._accumulator(phase, up_keys, len(clients)) if up_keys else None
         bytes_up, client_metrics, seen = self._receive(r, pi, phase, work, clients, up_keys, acc)
         if sorted(seen) != list(clients):
             missing = sorted(set(clients) - set(seen))
@@ -276,7 +291,10 @@ class Federation:
                     self.coding.changed(agg.update)
             similarity, update, weights = agg.similarity, agg.update, agg.weights
             sqw, sqm = agg.key_sq_norm_weighted, agg.key_sq_norm_mean
+            # a rule other than the mean says what it did (metrics line); the mean's lines stay as they were
+            info = {} if self.aggregator is MEAN else {"rule": self.aggregator.spec(), **agg.info}
         else:
+            info = {}
             similarity, update, sqw, sqm = {}, {}, {}, {}
             total = sum(client_metrics[c]["samples"] for c in clients) or 1
             weights = {c: client_metrics[c]["samples"] / total for c in clients}
@@ -287,7 +305,7 @@ class Federation:
                 bytes_down += self.ledger.record(r, pi, phase.name, "down", c, bc)
         return PhaseResult(round=r, phase=phase, participants=clients, weights=weights, similarity=similarity,
                            update=update, key_sq_norm_weighted=sqw, key_sq_norm_mean=sqm, bytes_up=bytes_up,
-                           bytes_down=bytes_down, client_metrics=client_metrics)
+                           bytes_down=bytes_down, client_metrics=client_metrics, aggregate=info)
 
     # -- evaluation ---------------------------------------------------------------------------------------------------------
     def _evaluate(self, r: int, initial: bool = False) -> dict:
@@ -496,6 +514,7 @@ class Federation:
         return {
             "strategy": self.strategy.label(),
             "codec": self.codec_summary(),
+            "aggregate": self.aggregator.spec(),
             "rounds_completed": self.state.next_round,
             "rounds_planned": self.rounds,
             "clients": len(self.client_ids),

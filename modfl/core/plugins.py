@@ -27,6 +27,7 @@ GROUPS = {
     "tasks": "modfl.tasks",
     "transports": "modfl.transports",
     "codecs": "modfl.codecs",
+    "aggregators": "modfl.aggregators",
     "commands": "modfl.commands",
 }
 BUILTIN_DIST = "modfl"
@@ -176,8 +177,20 @@ class CodecSpec:
     arg_help: str = ""
 
 
+@dataclass(frozen=True)
+class AggregatorSpec:
+    """An aggregation rule (docs/plugins.md, "Aggregators"): `factory(arg)` returns a `modfl.core.aggregator.
+    Aggregator`. `arg` is the text after the first colon of a spec (`trimmed:0.1` -> "0.1", None when absent); a bad
+    argument raises `modfl.core.aggregator.AggregatorError`."""
+    name: str
+    description: str
+    factory: Callable[..., Any]
+    #: what `arg` may be, for `modfl plugins` and the error of a bad spec ("" when the rule takes none)
+    arg_help: str = ""
+
+
 SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec,
-              "codecs": CodecSpec, "commands": CommandSpec}
+              "codecs": CodecSpec, "aggregators": AggregatorSpec, "commands": CommandSpec}
 
 
 @dataclass

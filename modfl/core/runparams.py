@@ -55,6 +55,22 @@ CODEC_FLAG_PARAMS: tuple[Param, ...] = tuple(
     Param(flag, str, None, p.help, nullable=True) for flag, key in CODEC_FLAGS.items()
     for p in CODEC_PARAMS if p.name == key)
 
+# `[aggregate]`: the rule that turns a phase's accepted updates into the global change (docs/architecture.md, "Robust
+# aggregation"; modfl.core.aggregator). Part of the run's identity when it is not the mean.
+AGGREGATE_PARAMS: tuple[Param, ...] = (
+    Param("rule", str, "mean", "aggregation rule: mean, clip:B | clip:median*K [:module], median, trimmed:B (per "
+          "side), krum:F[:M]"),
+)
+AGGREGATE_FLAGS: dict[str, str] = {"aggregate": "rule"}
+AGGREGATE_FLAG_PARAMS: tuple[Param, ...] = tuple(
+    Param(flag, str, None, p.help, nullable=True) for flag, key in AGGREGATE_FLAGS.items()
+    for p in AGGREGATE_PARAMS if p.name == key)
+# every flag that sets a key of a table other than [run]: flag -> (table, key, the key's default)
+TABLE_FLAGS: dict[str, tuple[str, str, str]] = {
+    **{f: ("codec", k, "none") for f, k in CODEC_FLAGS.items()},
+    **{f: ("aggregate", k, "mean") for f, k in AGGREGATE_FLAGS.items()},
+}
+
 # [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id
 # order whatever their arrival order), so a run may be resumed on another one; device and threads change float
 # reduction order at most, and a resumed auto-thread run reuses its recorded count.

@@ -64,6 +64,8 @@ class PhaseResult:
     bytes_up: int = 0
     bytes_down: int = 0
     client_metrics: dict[int, dict[str, float]] = field(default_factory=dict)
+    #: what a rule other than the mean reported (clipped / selected clients, its bound); empty for the mean
+    aggregate: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ Every check raises `ContractViolation` (an AssertionError) listing each problem 
 docs/plugins.md for what each check guarantees.
 """
 
+from modfl.testing.aggregator_checks import check_aggregator, check_aggregator_plugin
 from modfl.testing.codec_checks import check_codec, check_codec_plugin
 from modfl.testing.cost_checks import check_cost_matches_ledger
 from modfl.testing.driver import PhaseRecord, StrategyDriver
@@ -25,5 +26,6 @@ __all__ = [
     "check_partition", "check_model", "check_frozen_modules_unchanged", "check_task", "check_task_reproducible",
     "check_spec", "check_strategy", "check_state_roundtrip", "check_cost_matches_ledger",
     "check_model_plugin", "check_strategy_plugin", "check_codec", "check_codec_plugin",
+    "check_aggregator", "check_aggregator_plugin",
     "build_federation", "context_for_model", "context_from_state", "default_model", "first_batch",
 ]

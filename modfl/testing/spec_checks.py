@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from modfl.core.params import Param
-from modfl.core.plugins import CodecSpec, ModelSpec, StrategySpec, TaskSpec, TransportSpec
+from modfl.core.plugins import AggregatorSpec, CodecSpec, ModelSpec, StrategySpec, TaskSpec, TransportSpec
 from modfl.errors import UserError
 from modfl.testing.violation import Findings
 
-_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec, CodecSpec)
+_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec, CodecSpec, AggregatorSpec)
 
 
 def check_spec(spec: Any) -> None:

@@ -1,0 +1,76 @@
+"""Aggregation rules in whole runs on the memory engine (docs/architecture.md, "Robust aggregation"): the default is
+the run it always was (identity hash included), every rule composes with two-phase rounds, FedLAMA's per-tensor
+syncs and codecs, a run with a rule is bitwise reproducible and resumes bitwise, and a rule that cannot aggregate a
+phase is refused before anything is trained."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fedutil import toy_federation
+from modfl.core.aggregator import AggregatorError
+from modfl.core.rundir import config_hash
+from modfl.session import identity, resolve_config
+
+STRATS = {"fedavg": {}, "adaptive": {"zeta": 1}, "fedlama": {}}
+
+
+def _final(strategy, rounds=2, **run):
+    asm = toy_federation(strategy, rounds=rounds, extra=STRATS[strategy], clients=5, **run)
+    asm.federation.run()
+    return asm.federation
+
+
+def test_the_mean_keeps_the_identity_and_the_run():
+    flags = {"model": "toy", "strategy": "fedavg", "clients": 4}
+    plain = resolve_config(flags, {"samples_per_client": 24}, None)
+    named = resolve_config({**flags, "aggregate": "mean"}, {"samples_per_client": 24}, None)
+    assert plain["aggregate"] == {"rule": "mean"} and "aggregate" not in identity(plain)
+    assert config_hash(identity(plain)) == config_hash(identity(named))
+    other = resolve_config({**flags, "aggregate": "median"}, {"samples_per_client": 24}, None)
+    assert config_hash(identity(other)) != config_hash(identity(plain))
+
+
+@pytest.mark.parametrize("strategy", list(STRATS))
+@pytest.mark.parametrize("rule", ["median", "trimmed:0.2", "krum:1", "clip:0.05", "clip:median*1:module"])
+def test_every_rule_composes_with_every_strategy_and_is_reproducible(strategy, rule):
+    a, b = _final(strategy, aggregate=rule), _final(strategy, aggregate=rule)
+    assert all(torch.equal(a.global_state[k], b.global_state[k]) for k in a.global_state)
+    mean = _final(strategy)
+    assert any(not torch.equal(a.global_state[k], mean.global_state[k]) for k in a.global_state)
+    phases = [ln for ln in a.metrics_lines if ln["type"] == "phase" and ln["uploaded"]]
+    assert phases and all("aggregate" in ln for ln in phases)
+    assert a.summary()["aggregate"] == rule and mean.summary()["aggregate"] == "mean"
+    assert all("aggregate" not in ln for ln in mean.metrics_lines)
+
+
+def test_a_rule_composes_with_codecs():
+    fed = _final("adaptive", aggregate="trimmed:0.2", codec="int8", down_codec="fp16")
+    assert all(torch.isfinite(v).all() for v in fed.global_state.values())
+
+
+def test_krum_with_too_few_clients_is_refused_before_training():
+    asm = toy_federation("fedavg", rounds=1, clients=4, aggregate="krum:1")
+    with pytest.raises(AggregatorError, match="needs at least 5 participants"):
+        asm.federation.check_first_phase()
+
+
+def test_a_resumed_run_with_a_held_rule_is_bitwise(tmp_path):
+    from modfl.session import finish_run, launch, resume_run
+    cfg = resolve_config({"model": "toy", "strategy": "adaptive", "clients": 5, "rounds": 3, "eval_every": 0,
+                          "aggregate": "clip:median*2", "out": str(tmp_path)}, {"samples_per_client": 24, "zeta": 1},
+                         None)
+    asm, d_full = launch(cfg)
+    asm.federation.run()
+    finish_run(asm, d_full)
+    short = dict(cfg, run=dict(cfg["run"], rounds=2, name="short"))
+    asm, d = launch(short)
+    asm.federation.run()
+    finish_run(asm, d)
+    asm, d = resume_run(d, {"rounds": 3}, {})
+    asm.federation.run()
+    full = toy_federation("adaptive", rounds=3, clients=5, extra=STRATS["adaptive"], aggregate="clip:median*2")
+    full.federation.run()
+    assert all(torch.equal(asm.federation.global_state[k], full.federation.global_state[k])
+               for k in full.federation.global_state)
