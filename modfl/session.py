@@ -12,6 +12,7 @@ re-run. Layout:
     [transport] <the transport's declared options>
     [codec]     up, down, policy (docs/architecture.md, "Codecs")
     [aggregate] rule (docs/architecture.md, "Robust aggregation")
+    [privacy]   mode, noise_multiplier, clip, delta, target_epsilon (docs/architecture.md, "Differential privacy")
 
 Every entry point - `modfl train` on any transport, `modfl drop serve`, Flower's simulation and deployment ServerApp,
 `modfl.train()` and every resume - goes through `launch`, so one bad config gets one message wherever it is given.
@@ -38,14 +39,15 @@ from modfl.core.nodes import build_task, knobs, make_node, run_codecs
 from modfl.core.params import Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
-from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, TABLE_FLAGS,
-                                  DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
+from modfl.core.privacy import Privacy, PrivacySpec
+from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, PRIVACY_FLAGS,
+                                  PRIVACY_PARAMS, TABLE_FLAGS, DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
 from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
-SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate")
+SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate", "privacy")
 # keys of `flags` that name plugins rather than run parameters
 PLUGIN_FLAGS = ("model", "strategy", "preset")
 
@@ -108,7 +110,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     trspec_file = plugins.load("transports", str(base["run"].get("transport") or RUN_PARAM["transport"].default))
     for sec, params in (("run", RUN_PARAMS), ("model", mspec.params), ("strategy", sspec.params),
                         ("task", tspec.params), ("transport", trspec_file.params), ("codec", CODEC_PARAMS),
-                        ("aggregate", AGGREGATE_PARAMS)):
+                        ("aggregate", AGGREGATE_PARAMS), ("privacy", PRIVACY_PARAMS)):
         check_file_types(params, base[sec], f"{where_file} [{sec}]")
     run_given = {**tspec.run_defaults, **base["run"]}
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
@@ -120,7 +122,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         # the file's [transport] options belong to the transport it named; another one starts from its own defaults
         given["transport"] = {}
     _route_extra(extra, sections, given, f"strategy {sspec.name} / model {mspec.name}")
-    return {
+    config = {
         "run": run,
         "model": {"name": mspec.name, "preset": preset, **resolve_params(mspec.params, given["model"],
                                                                         f"model {mspec.name}")},
@@ -130,7 +132,10 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "transport": resolve_params(trspec.params, given["transport"], f"transport {trspec.name}"),
         "codec": resolve_codec(base["codec"], flags, where_file),
         "aggregate": resolve_aggregate(base["aggregate"], flags, where_file),
+        "privacy": resolve_privacy(base["privacy"], flags, where_file),
     }
+    run_privacy(config)         # DP and the rule agree
+    return config
 
 
 def resolve_codec(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
@@ -151,6 +156,30 @@ def resolve_aggregate(given: Mapping[str, Any], flags: Mapping[str, Any], where:
     aggregate = resolve_params(AGGREGATE_PARAMS, table, f"{where} [aggregate]")
     parse_aggregator(aggregate["rule"])
     return aggregate
+
+
+def resolve_privacy(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
+    """The `[privacy]` table: the file's keys, then the DP flags; checked now (and the accountant's library found)."""
+    table = dict(given)
+    table.update({key: flags[flag] for flag, key in PRIVACY_FLAGS.items() if flags.get(flag) is not None})
+    privacy = resolve_params(PRIVACY_PARAMS, table, f"{where} [privacy]")
+    if PrivacySpec.from_table(privacy).active:
+        from modfl.privacy.accountant import check_available
+        check_available()
+    return privacy
+
+
+def run_privacy(config: Mapping[str, Any]) -> Privacy | None:
+    """The run's DP mechanism with its accountant (None without --dp); central DP is its own rule (the noised
+    sum), so it takes no --aggregate."""
+    spec = PrivacySpec.from_table(config.get("privacy"))
+    if not spec.active:
+        return None
+    if spec.mode == "central" and (config.get("aggregate") or {}).get("rule") not in (None, "", "mean"):
+        raise ConfigError("--dp central aggregates by the noised sum of clipped updates itself; drop --aggregate, "
+                          "or use --dp local (the server's rule then works on the noised uploads)")
+    from modfl.privacy.accountant import epsilon
+    return Privacy(spec, epsilon)
 
 
 def run_aggregator(config: Mapping[str, Any]):
@@ -274,7 +303,7 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
-            codecs=self.codecs, aggregator=run_aggregator(config))
+            codecs=self.codecs, aggregator=run_aggregator(config), privacy=run_privacy(config))
 
     def _transport(self, ctx: TransportContext, link: Any):
         """(transport, {client: samples}) in the one call form of the transport's kind."""
@@ -322,6 +351,9 @@ def identity(config: Mapping[str, Any]) -> dict:
     aggregate = config.get("aggregate") or {}
     if aggregate.get("rule") not in (None, "", "mean"):
         out["aggregate"] = aggregate    # likewise: a run with the mean keeps its identity
+    privacy = config.get("privacy") or {}
+    if privacy.get("mode") not in (None, "", "none"):
+        out["privacy"] = privacy        # and a run without DP
     return out
 
 

@@ -5,6 +5,8 @@ phase is refused before anything is trained."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -74,3 +76,42 @@ def test_a_resumed_run_with_a_held_rule_is_bitwise(tmp_path):
     full.federation.run()
     assert all(torch.equal(asm.federation.global_state[k], full.federation.global_state[k])
                for k in full.federation.global_state)
+
+
+# -- the command line and the config file ------------------------------------------------------------------------------
+
+TOY = ["train", "--model", "toy", "--strategy", "fedavg", "--rounds", "1", "--clients", "5", "--samples-per-client",
+       "24", "--eval-every", "0", "--json"]
+
+
+def test_train_aggregate_flag_and_table_give_the_same_run(capsys, tmp_path):
+    import json
+
+    from cliutil import main
+    code, out, err = main(capsys, *TOY, "--aggregate", "trimmed:0.2", "--out", str(tmp_path / "a"))
+    assert code == 0, err
+    run = Path(json.loads(out)["run_dir"])
+    assert json.loads((run / "summary.json").read_text())["aggregate"] == "trimmed:0.2"
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["aggregate"] for ln in lines if ln["type"] == "phase"] == [{"rule": "trimmed:0.2",
+                                                                          "trimmed_per_side": 1}]
+    assert 'rule = "trimmed:0.2"' in (run / "config.toml").read_text()
+    code, out, err = main(capsys, "train", "--config", str(run / "config.toml"), "--json", "--out",
+                          str(tmp_path / "b"), "--name", "again")
+    assert code == 0, err
+    again = Path(json.loads(out)["run_dir"])
+    from safetensors.torch import load_file
+    a, b = load_file(str(run / "final.safetensors")), load_file(str(again / "final.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    code, _, err = main(capsys, "train", "--resume", str(run), "--aggregate", "median")
+    assert code == 2 and "--aggregate cannot change when resuming" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("args,msg", [(["--aggregate", "trimmed:0.7"], "0 <= B < 0.5"),
+                                      (["--aggregate", "krum:2"], "needs at least 7 participants"),
+                                      (["--aggregate", "avg"], "unknown aggregator 'avg'")])
+def test_a_bad_rule_is_one_line_and_writes_nothing(capsys, tmp_path, args, msg):
+    from cliutil import main
+    code, _, err = main(capsys, *TOY, *args, "--out", str(tmp_path))
+    assert code != 0 and msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.iterdir())

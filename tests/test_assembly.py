@@ -151,7 +151,7 @@ ENTRY_MODULES = {"modfl", "modfl.entry", "modfl.cli", "modfl.cliopts", "modfl.tr
 LAYERS = [
     ("core", ("modfl.errors", "modfl.core")),
     ("plugins and libraries", ("modfl.strategies", "modfl.models", "modfl.grasp", "modfl.transports",
-                               "modfl.engines", "modfl.codecs", "modfl.aggregators", "modfl.reporting",
+                               "modfl.engines", "modfl.codecs", "modfl.aggregators", "modfl.privacy", "modfl.reporting",
                                "modfl.testing")),
     ("assembly", ("modfl.session",)),
     ("experiments", ("modfl.experiments",)),

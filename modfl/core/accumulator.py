@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Collection, Mapping, Sequence
+from typing import Callable, Collection, Mapping, Sequence
 
 import torch
 
@@ -251,7 +251,9 @@ class UpdateAccumulator:
     def _check(self, cid: int, num_samples: int, update: Mapping[str, torch.Tensor]) -> None:
         check_update(cid, num_samples, update, self.keys, self._shape, self._dtype)
 
-    def finalize(self) -> AggregateResult:
+    def finalize(self, perturb: Callable[[dict[str, torch.Tensor]], None] | None = None) -> AggregateResult:
+        """G, and S_m against G. `perturb(G)` (central DP's noise, core/privacy.py) may change the float32 mean in
+        place before anything is derived from it, so S_m is measured against the change that is released."""
         if not self._weights:
             raise RuntimeError("no client updates were added")
         self._flush()
@@ -275,6 +277,10 @@ class UpdateAccumulator:
             if k not in flat_keys:
                 a.div_(total)                  # in place: A_m becomes G_m, no extra buffer
             update[k] = a if a.dtype == self._dtype[k] else a.to(self._dtype[k])
+        if perturb is not None:
+            perturb(self._acc)
+            update = {k: self._acc[k] if self._acc[k].dtype == self._dtype[k] else self._acc[k].to(self._dtype[k])
+                      for k in self.keys}
         sim: dict[str, float | None] = {}
         if self.similarity:
             gsq = dict(zip(self._norm_keys, self._norms([self._acc[k] for k in self._norm_keys])))

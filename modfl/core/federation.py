@@ -24,6 +24,7 @@ from modfl.core.interrupts import uninterrupted
 from modfl.core.ledger import CommLedger
 from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhasePlan, build_context, plan_phase
+from modfl.core.privacy import CentralDP, Privacy
 from modfl.core import integrity
 from modfl.core.rundir import DIGEST_KEY, RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
@@ -51,6 +52,7 @@ class RunState:
     wall_s: float = 0.0
     stopped: str | None = None
     last_eval: dict | None = None
+    dp_releases: int = 0            # Gaussian releases so far (core/privacy.py), the accountant's input
 
 
 class Federation:
@@ -59,11 +61,14 @@ class Federation:
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
                  hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
                  client_samples: dict[int, int] | None = None, threads: int | None = None,
-                 codecs: Codecs | None = None, aggregator: Aggregator | None = None):
+                 codecs: Codecs | None = None, aggregator: Aggregator | None = None,
+                 privacy: Privacy | None = None):
         self.model = model
         # the rule that turns a phase's accepted updates into the global change (core/aggregator.py); the mean
         # (UpdateAccumulator) unless the run names another
         self.aggregator = aggregator or MEAN
+        # differential privacy (core/privacy.py): None, or the spec and the accountant the assembly chose
+        self.privacy = privacy if privacy is not None and privacy.spec.active else None
         self.threads = threads          # the run's thread count, recorded in checkpoints (a resume reuses it)
         self.run_id: str | None = None  # drawn at the first checkpoint; binds the run's files (core/integrity.py)
         self.task = task
@@ -111,6 +116,9 @@ class Federation:
 
     def _check_aggregation(self, r: int, plan: PhasePlan) -> None:
         """The rule can aggregate this phase (enough participants; a rule that holds the updates: enough memory)."""
+        if plan.upload and self.privacy is not None and self.privacy.spec.mode == "local" and plan.phase.upload_values:
+            raise UserError(f"round {r} phase {plan.phase.name} uploads values (FedLAMA's syncs), which --dp local "
+                            "cannot clip as an update; use --dp central or another strategy")
         if plan.upload:
             check_phase(self.aggregator, len(plan.clients), self.global_state, plan.upload,
                         f"round {r} phase {plan.phase.name}")
@@ -150,6 +158,8 @@ class Federation:
                                       f"GB, exceeding the {self.budget_bytes / 1e9:g} GB budget")
                 return False
             self._check_aggregation(r, plan)
+            if self._privacy_stop(r, plan):
+                return False
             if self.hooks.phase_start:
                 self.hooks.phase_start(r, pi, phase, len(plan.clients))
             t0 = time.perf_counter()
@@ -167,11 +177,27 @@ class Federation:
             }
             if result.aggregate:
                 line["aggregate"] = result.aggregate      # a rule other than the mean: who was clipped / selected
+            if self.privacy is not None:
+                self.state.dp_releases += self.privacy.spec.releases(bool(plan.upload), phase.similarity)
+                line["epsilon"] = self.privacy.epsilon_after(self.state.dp_releases)
+                line["dp_releases"] = self.state.dp_releases
             self._log(line)
             if self.hooks.phase_end:
                 self.hooks.phase_end(line)
             phase = self.strategy.end_phase(r, phase, result)
             pi += 1
+        return True
+
+    def _privacy_stop(self, r: int, plan: PhasePlan) -> bool:
+        """--target-epsilon: stop before a phase whose releases would take epsilon past the target."""
+        if self.privacy is None or self.privacy.spec.target_epsilon is None:
+            return False
+        after = self.state.dp_releases + self.privacy.spec.releases(bool(plan.upload), plan.phase.similarity)
+        eps = self.privacy.epsilon_after(after)
+        if eps <= self.privacy.spec.target_epsilon:
+            return False
+        self.state.stopped = (f"privacy: round {r} phase {plan.phase.name} would raise epsilon to {eps:.3f}, above "
+                              f"the target {self.privacy.spec.target_epsilon:g} (delta {self.privacy.spec.delta:g})")
         return True
 
     @staticmethod
@@ -227,10 +253,14 @@ class Federation:
                    v.shape == self.global_state[k].shape else v for k, v in upd.items()}
         return upd, counted
 
-    def _accumulator(self, phase: Phase, up_keys: Sequence[str], clients: int) -> Aggregation:
+    def _accumulator(self, phase: Phase, up_keys: Sequence[str], clients: int, r: int, pi: int) -> Aggregation:
         groups: dict[str, list[str]] = {}
         for k in up_keys:
             groups.setdefault(self.key_module[k], []).append(k)
+        if self.privacy is not None and self.privacy.spec.mode == "central":
+            return CentralDP(self.privacy.spec, derive_seed(self.seed, "dp-central", r, pi), groups, self.global_state,
+                             similarity=phase.similarity,
+                             similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
         return self.aggregator.start(groups, self.global_state, similarity=phase.similarity,
                                      weighting=phase.weighting, clients=clients,
                                      similarity_keys=similarity_keys(self.param_keys, phase.similarity_buffers))
@@ -273,7 +303,7 @@ class Federation:
         uplink = self.coding.uplink(plan.trained) if self.coding is not None else CodecMap()
         work = PhaseWork(r, pi, phase.name, clients, down, plan.trained, plan.train, up_keys,
                          phase.local_epochs, phase.upload_values, upload_layout=self.space.layout(up_keys, uplink))
-        acc = self._accumulator(phase, up_keys, len(clients)) if up_keys else None
+        acc = self._accumulator(phase, up_keys, len(clients), r, pi) if up_keys else None
         bytes_up, client_metrics, seen = self._receive(r, pi, phase, work, clients, up_keys, acc)
         if sorted(seen) != list(clients):
             missing = sorted(set(clients) - set(seen))
@@ -292,7 +322,8 @@ class Federation:
             similarity, update, weights = agg.similarity, agg.update, agg.weights
             sqw, sqm = agg.key_sq_norm_weighted, agg.key_sq_norm_mean
             # a rule other than the mean says what it did (metrics line); the mean's lines stay as they were
-            info = {} if self.aggregator is MEAN else {"rule": self.aggregator.spec(), **agg.info}
+            info = {} if self.aggregator is MEAN and self.privacy is None else {"rule": self.aggregator.spec(),
+                                                                                 **agg.info}
         else:
             info = {}
             similarity, update, sqw, sqm = {}, {}, {}, {}
@@ -380,6 +411,8 @@ class Federation:
             "ledger_rows": len(self.ledger.rows), "metrics_lines": len(self.metrics_lines),
             "threads": self.threads or torch.get_num_threads(), "integrity": record,
         }
+        if self.privacy is not None:
+            info["dp_releases"] = self.state.dp_releases
         if codec_meta is not None:
             info["codec"] = {"file": f"round_{r:04d}.codec.safetensors", **codec_meta}
         rd.write_json(rd.latest, integrity.seal(info))
@@ -407,7 +440,8 @@ class Federation:
         self.strategy.load_state_dict(info["strategy"])
         self.state = RunState(next_round=info["next_round"],
                               compute_s={int(k): v for k, v in info["compute_s"].items()},
-                              wall_s=info["wall_s"], last_eval=info.get("last_eval"))
+                              wall_s=info["wall_s"], last_eval=info.get("last_eval"),
+                              dp_releases=int(info.get("dp_releases", 0)))
         self.ledger = self._read_ledger(info)
         integrity.check("ledger", integrity.text_digest(self.ledger.to_csv()), record.get("ledger_sha256"), rd.ledger,
                         f"its rows up to round {info['round']} differ from what that checkpoint recorded (a value "
@@ -515,6 +549,7 @@ class Federation:
             "strategy": self.strategy.label(),
             "codec": self.codec_summary(),
             "aggregate": self.aggregator.spec(),
+            "privacy": self.privacy_summary(),
             "rounds_completed": self.state.next_round,
             "rounds_planned": self.rounds,
             "clients": len(self.client_ids),
@@ -532,6 +567,15 @@ class Federation:
             # the task's names for its results, so `modfl report` reads them from the run, not from the task's code
             "vocabulary": vocabulary.to_json() if (vocabulary := Vocabulary.of(self.task)) else None,
         }
+
+    def privacy_summary(self) -> dict | None:
+        """The DP mechanism and epsilon at delta over every release so far (None without --dp)."""
+        if self.privacy is None:
+            return None
+        p = self.privacy.spec
+        return {"mode": p.mode, "noise_multiplier": p.noise_multiplier, "clip": p.clip, "delta": p.delta,
+                "releases": self.state.dp_releases, "epsilon": self.privacy.epsilon_after(self.state.dp_releases),
+                "target_epsilon": p.target_epsilon}
 
     def codec_summary(self) -> dict:
         """The codecs as specs, and per direction the modules whose codec is lossless for every tensor they carry

@@ -18,6 +18,7 @@ from modfl.core.codec import Codecs
 from modfl.core.codecspec import parse_codecs
 from modfl.core.coding import ClientCoding, KeySpace
 from modfl.core.partition import is_travelling
+from modfl.core.privacy import local_noise
 from modfl.core.transport import ClientNode
 from modfl.errors import UserError
 
@@ -67,7 +68,7 @@ def make_node(config: Mapping[str, Any], task, index: int, model, partition, sta
     run = config["run"]
     return ClientNode(index if client_id is None else client_id, task.client_dataset(index), task.collate,
                       task.batch_size, model, partition, state, int(run["seed"]), lr=run["lr"], device=device,
-                      coding=client_coding(config, partition, state))
+                      coding=client_coding(config, partition, state), privacy=local_noise(config))
 
 
 @dataclass(frozen=True)

@@ -65,10 +65,27 @@ AGGREGATE_FLAGS: dict[str, str] = {"aggregate": "rule"}
 AGGREGATE_FLAG_PARAMS: tuple[Param, ...] = tuple(
     Param(flag, str, None, p.help, nullable=True) for flag, key in AGGREGATE_FLAGS.items()
     for p in AGGREGATE_PARAMS if p.name == key)
+# `[privacy]`: user-level DP-FedAvg (docs/architecture.md, "Differential privacy"; modfl.core.privacy). Part of the
+# run's identity when mode is not none.
+PRIVACY_PARAMS: tuple[Param, ...] = (
+    Param("mode", str, "none", "differential privacy: none, central (the server noises the sum of clipped updates) "
+          "or local (each client noises its clipped update before upload)"),
+    Param("noise_multiplier", float, 1.0, "DP noise multiplier z (sigma = z C)", min=0.0),
+    Param("clip", float, 1.0, "DP clipping bound C on each client's whole upload (L2)", min=0.0),
+    Param("delta", float, 1e-5, "DP delta at which epsilon is reported", min=0.0, max=1.0),
+    Param("target_epsilon", float, None, "stop before a phase would take epsilon (at delta) past this",
+          min=0.0, nullable=True),
+)
+PRIVACY_FLAGS: dict[str, str] = {"dp": "mode", "noise_multiplier": "noise_multiplier", "clip": "clip",
+                                 "delta": "delta", "target_epsilon": "target_epsilon"}
+PRIVACY_FLAG_PARAMS: tuple[Param, ...] = tuple(
+    Param(flag, p.type, None, p.help, nullable=True, min=p.min, max=p.max) for flag, key in PRIVACY_FLAGS.items()
+    for p in PRIVACY_PARAMS if p.name == key)
 # every flag that sets a key of a table other than [run]: flag -> (table, key, the key's default)
-TABLE_FLAGS: dict[str, tuple[str, str, str]] = {
+TABLE_FLAGS: dict[str, tuple[str, str, object]] = {
     **{f: ("codec", k, "none") for f, k in CODEC_FLAGS.items()},
     **{f: ("aggregate", k, "mean") for f, k in AGGREGATE_FLAGS.items()},
+    **{f: ("privacy", k, next(p.default for p in PRIVACY_PARAMS if p.name == k)) for f, k in PRIVACY_FLAGS.items()},
 }
 
 # [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id

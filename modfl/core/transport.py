@@ -112,7 +112,8 @@ class ClientNode:
 
     def __init__(self, client_id: int, samples: Sequence[Any], collate: Callable, batch_size: int,
                  model: nn.Module, partition: ModulePartition, initial_state: Mapping[str, torch.Tensor],
-                 run_seed: int, lr: float = 1e-3, device: str = "cpu", coding: ClientCoding | None = None):
+                 run_seed: int, lr: float = 1e-3, device: str = "cpu", coding: ClientCoding | None = None,
+                 privacy: Any = None):
         self.client_id = client_id
         self.samples = samples
         self.collate = collate
@@ -125,6 +126,8 @@ class ClientNode:
         self.device = device
         # codecs (docs/architecture.md, "Codecs"): the mirror of the server's model and error-feedback residuals
         self.coding = coding
+        # local DP (core/privacy.py: LocalNoise): the upload is clipped and noised here, before it is encoded
+        self.privacy = privacy
 
     @property
     def num_samples(self) -> int:
@@ -165,6 +168,9 @@ class ClientNode:
             self.state[k].copy_(v)
         upd = ({k: self.state[k].clone() for k in w.upload_keys} if w.upload_values
                else delta(after, before, w.upload_keys))
+        if self.privacy is not None and w.upload_keys:
+            upd = self.privacy.privatize(upd, w.upload_keys, derive_seed(self.run_seed, "dp-local", w.round,
+                                                                         w.phase_index, self.client_id))
         if self.coding is not None:
             upd = self.coding.encode_upload(upd, w.upload_keys, w.upload_values, w.train_modules,
                                             (self.run_seed, "up", w.round, w.phase_index, self.client_id))

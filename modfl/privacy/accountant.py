@@ -1,0 +1,38 @@
+"""epsilon at delta of a run's Gaussian releases, from Google's `dp-accounting` (its RDP accountant;
+docs/dependencies.md says why this library).
+
+Every release of a `--dp` run is a Gaussian mechanism of the same noise multiplier z on a query of L2 sensitivity 1
+(in units of its bound: C for the update sum, sqrt(M) for the S_m sums), with every client taking part (no sampling
+amplification is claimed), so the run's privacy loss is the self-composition of `releases` Gaussian(z) events."""
+
+from __future__ import annotations
+
+import functools
+
+from modfl.errors import ConfigError
+
+
+def _library():
+    try:
+        import dp_accounting
+    except ImportError:
+        raise ConfigError("--dp needs the dp-accounting package for its privacy accountant; install it with "
+                          "pip install 'modfl[privacy]' (bin/bootstrap does)") from None
+    return dp_accounting
+
+
+def check_available() -> None:
+    """Refuse a --dp run before anything is built when the accountant's library is missing."""
+    _library()
+
+
+@functools.lru_cache(maxsize=4096)
+def epsilon(noise_multiplier: float, releases: int, delta: float) -> float:
+    """epsilon at `delta` after `releases` Gaussian(z) mechanisms (RDP accountant, its default orders)."""
+    if releases <= 0:
+        return 0.0
+    dp = _library()
+    event = dp.SelfComposedDpEvent(dp.GaussianDpEvent(noise_multiplier), releases)
+    acc = dp.rdp.RdpAccountant()
+    acc.compose(event)
+    return float(acc.get_epsilon(delta))

@@ -1,0 +1,160 @@
+"""User-level DP-FedAvg (docs/architecture.md, "Differential privacy"): clipping exact, the noise's standard deviation
+within a statistical bound over many draws with a fixed seed, the accountant's epsilon the library's own for the same
+mechanism, runs bitwise reproducible and resumed bitwise, --target-epsilon stopping before it would be exceeded."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from fedutil import toy_federation
+from modfl.core.privacy import CentralDP, PrivacySpec, add_noise, clip_whole
+from modfl.errors import ConfigError
+from modfl.privacy.accountant import epsilon
+from modfl.session import resolve_config
+
+dp_accounting = pytest.importorskip("dp_accounting")
+
+TEMPLATE = {"a.w": torch.zeros(40, 2048), "a.b": torch.zeros(7), "b.w": torch.zeros(3, 4)}
+MODULES = {"a": ["a.w", "a.b"], "b": ["b.w"]}
+KEYS = ["a.w", "a.b", "b.w"]
+
+
+def _norm(u):
+    return math.sqrt(sum(float(v.double().square().sum()) for v in u.values()))
+
+
+def test_clipping_is_exact_and_keeps_the_direction():
+    g = torch.Generator().manual_seed(0)
+    u = {k: torch.randn(v.shape, generator=g) for k, v in TEMPLATE.items()}
+    c, was = clip_whole(u, KEYS, 2.5)
+    assert was and abs(_norm(c) - 2.5) <= 2.5 * 1e-6
+    ratio = [float((c[k].double() / u[k].double()).std()) for k in KEYS]
+    assert max(ratio) < 1e-6                      # one factor for every coordinate
+    same, was = clip_whole(u, KEYS, _norm(u) * 2)
+    assert not was and all(same[k] is u[k] for k in KEYS)
+
+
+def test_noise_has_the_asked_standard_deviation_and_is_seeded():
+    n, std = 400_000, 0.37
+    t = {"x": torch.zeros(n)}
+    add_noise(t, ["x"], std, seed=123)
+    x = t["x"].double()
+    # the sample std of n normals is within 5 standard errors (std / sqrt(2n)) of std; the mean within 5 std/sqrt(n)
+    assert abs(float(x.std()) - std) < 5 * std / math.sqrt(2 * n)
+    assert abs(float(x.mean())) < 5 * std / math.sqrt(n)
+    again = {"x": torch.zeros(n)}
+    add_noise(again, ["x"], std, seed=123)
+    other = {"x": torch.zeros(n)}
+    add_noise(other, ["x"], std, seed=124)
+    assert torch.equal(t["x"], again["x"]) and not torch.equal(t["x"], other["x"])
+
+
+def test_central_noise_on_the_mean_is_z_c_over_n():
+    spec = PrivacySpec(mode="central", noise_multiplier=1.5, clip=0.2)
+    draws = []
+    for seed in range(40):
+        agg = CentralDP(spec, seed, MODULES, TEMPLATE, similarity=True, similarity_keys=None)
+        for cid in range(4):
+            agg.add(cid, 10, {k: torch.zeros(v.shape) for k, v in TEMPLATE.items()})
+        res = agg.finalize()
+        draws.append(torch.cat([res.update[k].reshape(-1) for k in KEYS]).double())
+    x = torch.stack(draws)
+    want = 1.5 * 0.2 / 4
+    assert abs(float(x.std()) - want) < 5 * want / math.sqrt(2 * x.numel())
+    assert res.key_sq_norm_weighted == res.key_sq_norm_mean          # no spread released
+
+
+def test_central_clips_each_update_before_the_sum():
+    spec = PrivacySpec(mode="central", noise_multiplier=1e-12, clip=1.0)     # ~no noise: the sum is visible
+    agg = CentralDP(spec, 0, MODULES, TEMPLATE, similarity=False, similarity_keys=None)
+    big = {k: torch.full(v.shape, 3.0) for k, v in TEMPLATE.items()}
+    agg.add(0, 5, big)
+    agg.add(1, 1, {k: torch.zeros(v.shape) for k, v in TEMPLATE.items()})
+    res = agg.finalize()
+    assert _norm(res.update) == pytest.approx(0.5, rel=1e-6) and res.info["clipped"] == [0]
+    assert res.weights == {0: 0.5, 1: 0.5}                                   # uniform: sensitivity C per client
+
+
+@pytest.mark.parametrize("z,k", [(0.8, 1), (1.1, 7), (4.0, 40)])
+def test_epsilon_is_the_librarys_for_the_same_mechanism(z, k):
+    acc = dp_accounting.rdp.RdpAccountant()
+    for _ in range(k):
+        acc.compose(dp_accounting.GaussianDpEvent(z))
+    assert epsilon(z, k, 1e-5) == pytest.approx(acc.get_epsilon(1e-5), rel=1e-9)
+    assert epsilon(z, 0, 1e-5) == 0.0
+
+
+def _run(strategy="fedavg", rounds=3, extra=None, **run):
+    asm = toy_federation(strategy, rounds=rounds, clients=4, extra=extra, **run)
+    asm.federation.run()
+    return asm.federation
+
+
+@pytest.mark.parametrize("mode", ["central", "local"])
+def test_a_dp_run_is_bitwise_reproducible_and_reports_epsilon_every_phase(mode):
+    kw = dict(dp=mode, noise_multiplier=1.2, clip=0.05, delta=1e-5)
+    a, b = _run(**kw), _run(**kw)
+    assert all(torch.equal(a.global_state[k], b.global_state[k]) for k in a.global_state)
+    plain = _run()
+    assert any(not torch.equal(a.global_state[k], plain.global_state[k]) for k in a.global_state)
+    phases = [ln for ln in a.metrics_lines if ln["type"] == "phase"]
+    # fedavg measures S_m every round: central DP releases the update sum and the S_m sums; local noise is on the
+    # uploads, so S_m is post-processing
+    per = 2 if mode == "central" else 1
+    assert [ln["dp_releases"] for ln in phases] == [per, 2 * per, 3 * per]
+    assert [ln["epsilon"] for ln in phases] == [epsilon(1.2, k * per, 1e-5) for k in (1, 2, 3)]
+    s = a.summary()["privacy"]
+    assert s["mode"] == mode and s["releases"] == 3 * per and s["epsilon"] == epsilon(1.2, 3 * per, 1e-5)
+    assert plain.summary()["privacy"] is None and all("epsilon" not in ln for ln in plain.metrics_lines)
+
+
+def test_central_counts_the_similarity_release_of_two_phase_rounds():
+    fed = _run("adaptive", rounds=2, extra={"zeta": 1}, dp="central", noise_multiplier=2.0, clip=0.05)
+    phases = [ln for ln in fed.metrics_lines if ln["type"] == "phase"]
+    # phase full: the update and the S_m sums; phase partial: its update (S_m not measured there)
+    assert [ln["phase"] for ln in phases] == ["full", "partial", "full", "partial"]
+    assert [ln["dp_releases"] for ln in phases] == [2, 3, 5, 6]
+    assert all(s is None or -1 <= s <= 1 for s in phases[0]["similarity"].values())
+
+
+def test_target_epsilon_stops_before_it_would_be_exceeded():
+    target = (epsilon(1.0, 2, 1e-5) + epsilon(1.0, 3, 1e-5)) / 2
+    fed = _run(rounds=5, dp="local", noise_multiplier=1.0, clip=0.05, target_epsilon=target)
+    assert fed.state.next_round == 2 and fed.state.stopped.startswith("privacy: round 2 phase")
+    assert fed.summary()["privacy"]["epsilon"] <= target
+
+
+def test_a_resumed_dp_run_is_bitwise(tmp_path):
+    from modfl.session import launch, resume_run
+    flags = {"model": "toy", "strategy": "fedavg", "clients": 4, "rounds": 2, "eval_every": 0, "out": str(tmp_path),
+             "dp": "local", "noise_multiplier": 1.0, "clip": 0.05, "name": "short"}
+    asm, d = launch(resolve_config(flags, {"samples_per_client": 24}, None))
+    asm.federation.run()
+    asm.federation._checkpoint(1)
+    from modfl.core.locks import unlock_dir
+    unlock_dir(d)
+    asm, d = resume_run(d, {"rounds": 4}, {})
+    asm.federation.run()
+    full = _run(rounds=4, dp="local", noise_multiplier=1.0, clip=0.05)
+    assert all(torch.equal(asm.federation.global_state[k], full.global_state[k]) for k in full.global_state)
+    assert asm.federation.summary()["privacy"]["releases"] == 4
+
+
+@pytest.mark.parametrize("flags,msg", [({"dp": "central", "aggregate": "median"}, "drop --aggregate"),
+                                       ({"dp": "public"}, "give central"),
+                                       ({"dp": "central", "noise_multiplier": 0.0}, "--noise-multiplier z > 0"),
+                                       ({"target_epsilon": 3.0}, "--target-epsilon needs --dp")])
+def test_bad_privacy_settings_are_one_line(flags, msg):
+    with pytest.raises(ConfigError) as e:
+        resolve_config({"model": "toy", "strategy": "fedavg", "clients": 4, **flags}, {"samples_per_client": 24}, None)
+    assert msg in str(e.value) and "\n" not in str(e.value)
+
+
+def test_local_dp_refuses_value_uploads_before_training():
+    asm = toy_federation("fedlama", rounds=2, clients=4, dp="local", noise_multiplier=1.0, clip=0.1)
+    from modfl.errors import UserError
+    with pytest.raises(UserError, match="uploads values"):
+        asm.federation.run()
