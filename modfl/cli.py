@@ -93,6 +93,27 @@ def train(
         display.summary(summary)
 
 
+def _cost_privacy(dp: str | None, z: float, delta: float):
+    """The `PrivacySpec` `modfl cost --dp` predicts for (None without --dp); bad values are one line."""
+    if not dp:
+        return None
+    from modfl.core.privacy import PrivacySpec
+    from modfl.privacy.accountant import check_available
+    spec = PrivacySpec.from_table({"mode": dp, "noise_multiplier": z, "delta": delta})
+    check_available()
+    return spec
+
+
+def _add_epsilon(rows: list[dict], privacy) -> None:
+    """Each row's epsilon at delta from its predicted releases, with the accountant a run uses."""
+    if privacy is None:
+        return
+    from modfl.privacy.accountant import epsilon
+    for r in rows:
+        if "dp_releases" in r:
+            r["epsilon"] = epsilon(privacy.noise_multiplier, r["dp_releases"], privacy.delta)
+
+
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def cost(
     ctx: typer.Context,
@@ -108,15 +129,22 @@ def cost(
     down_codec: Optional[str] = typer.Option(None, "--down-codec", help="downlink codec"),
     codec_policy: Optional[str] = typer.Option(None, "--codec-policy", help="module-aware uplink policy "
                                                "(focus:HI/LO)"),
+    dp: Optional[str] = typer.Option(None, "--dp", help="central or local: also predict epsilon (docs/"
+                                     "architecture.md, Differential privacy)"),
+    noise_multiplier: float = typer.Option(1.0, "--noise-multiplier", help="DP noise multiplier z"),
+    delta: float = typer.Option(1e-5, "--delta", help="DP delta at which epsilon is predicted"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes). Strategy
     options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5). With --codec / --down-codec the
-    figures are the bytes the ledger will bill, by planning the run's phases (exact for fixed plans)."""
+    figures are the bytes the ledger will bill, by planning the run's phases (exact for fixed plans). With --dp the
+    run's Gaussian releases and epsilon at --delta are predicted too."""
     from modfl.reporting.cost import estimate_methods
     table = {k: v for k, v in (("up", codec), ("down", down_codec), ("policy", codec_policy)) if v}
+    privacy = _cost_privacy(dp, noise_multiplier, delta)
     rows = estimate_methods(model, preset, clients, rounds, strategy, parse_extra(list(ctx.args)), seed,
-                            codec=table or None)
+                            codec=table or None, privacy=privacy)
+    _add_epsilon(rows, privacy)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
@@ -140,6 +168,11 @@ def cost(
     out.print(t)
     for text, (num, methods) in notes.items():
         out.print(escape(f"[{num}] {', '.join(methods)}: {text}"), highlight=False)
+    for r in rows if privacy is not None else ():
+        if "epsilon" in r:
+            out.print(escape(f"{r['method']}: {r['dp_releases']} Gaussian releases (--dp {privacy.mode}, z = "
+                             f"{privacy.noise_multiplier:g}): epsilon {r['epsilon']:.3f} at delta {privacy.delta:g}"),
+                      highlight=False)
 
 
 @app.command()

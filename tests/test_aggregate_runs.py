@@ -115,3 +115,57 @@ def test_a_bad_rule_is_one_line_and_writes_nothing(capsys, tmp_path, args, msg):
     code, _, err = main(capsys, *TOY, *args, "--out", str(tmp_path))
     assert code != 0 and msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert not any(tmp_path.iterdir())
+
+
+# -- an attacker among the clients (issue 26) ---------------------------------------------------------------------------
+
+class _Attacker:
+    """Wraps a transport: client 0's update, as it arrives, times `scale` (finite, well-formed, poisoned)."""
+
+    def __init__(self, inner, scale):
+        self.inner, self.scale = inner, scale
+
+    def run_phase(self, work):
+        from modfl.core.transport import Reply
+        for r in self.inner.run_phase(work):
+            if r.client_id == 0:
+                r = Reply(r.client_id, r.num_samples, {k: v * self.scale for k, v in r.update.items()}, r.seconds,
+                          r.metrics)
+            yield r
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def _attacked(rule, scale, rounds=3):
+    asm = toy_federation("fedavg", rounds=rounds, clients=5, **({} if rule == "mean" else {"aggregate": rule}))
+    fed = asm.federation
+    if scale is not None:
+        fed.transport = _Attacker(fed.transport, scale)
+    fed.run()
+    return fed
+
+
+def _dist(a, b):
+    return sum(float((a[k].double() - b[k].double()).square().sum()) for k in a if a[k].is_floating_point()) ** 0.5
+
+
+def test_one_attacker_breaks_the_mean():
+    clean = _attacked("mean", None)
+    hit = _attacked("mean", -1e3)
+    assert hit.state.last_eval["test/mse"] > 1e4 * clean.state.last_eval["test/mse"]
+    from modfl.core.accumulator import UpdateRejected
+    with pytest.raises(UpdateRejected, match="values too large"):
+        _attacked("mean", 1e6)     # the x1e6 model's next updates overflow: the run cannot go on
+
+
+@pytest.mark.parametrize("rule", ["median", "trimmed:0.2", "clip:median*2", "krum:1"])
+@pytest.mark.parametrize("scale", [1e6, -1e3, -1.0])
+def test_robust_rules_stay_with_the_clean_run(rule, scale):
+    clean = _attacked("mean", None)
+    w0 = toy_federation("fedavg", rounds=0, clients=5).federation.global_state
+    hit = _attacked(rule, scale)
+    # the attacked run ends closer to the clean run than the clean run moved from the initial model, and scores
+    # within 2 % of its mse (measured: 0.3 % to 1.1 %; the mean's is 1.5e8 times the clean one at x -1e3)
+    assert _dist(hit.global_state, clean.global_state) < 0.7 * _dist(clean.global_state, w0)
+    assert hit.state.last_eval["test/mse"] == pytest.approx(clean.state.last_eval["test/mse"], rel=0.02)

@@ -158,3 +158,31 @@ def test_local_dp_refuses_value_uploads_before_training():
     from modfl.errors import UserError
     with pytest.raises(UserError, match="uploads values"):
         asm.federation.run()
+
+
+def test_a_suite_sets_the_rule_and_the_privacy_per_method(tmp_path):
+    from modfl.experiments.suite import load_suite, run_config
+    p = tmp_path / "s.toml"
+    p.write_text('methods = ["t1", "a2"]\nseeds = [0]\n[model]\nname = "toy"\n[aggregate]\nrule = "median"\n'
+                 '[method.a2]\nprivacy = { mode = "local", noise_multiplier = 1.0, clip = 0.1 }\n')
+    suite = load_suite(p)
+    t1, a2 = (run_config(suite.shared, m, 0) for m in suite.methods)
+    assert t1["aggregate"] == {"rule": "median"} and "privacy" not in t1
+    assert a2["privacy"] == {"mode": "local", "noise_multiplier": 1.0, "clip": 0.1}
+    resolve_config({}, {}, None, data={k: v for k, v in a2.items()})      # a config modfl train accepts
+
+
+def test_cost_predicts_the_runs_releases_and_epsilon(capsys):
+    import json
+
+    from cliutil import main
+    code, out, err = main(capsys, "cost", "--model", "toy", "--clients", "4", "--rounds", "3", "--strategy", "t1",
+                          "--strategy", "a1", "--dp", "central", "--noise-multiplier", "1.2", "--json")
+    assert code == 0, err
+    rows = {r["method"]: r for r in json.loads(out)}
+    run = _run(rounds=3, dp="central", noise_multiplier=1.2, clip=0.05)
+    assert rows["t1"]["dp_releases"] == run.summary()["privacy"]["releases"] == 6
+    assert rows["t1"]["epsilon"] == run.summary()["privacy"]["epsilon"]
+    assert rows["a1"]["dp_releases"] == 9          # per round: full (update + S_m sums) and partial (update)
+    code, out, err = main(capsys, "cost", "--model", "toy", "--rounds", "3", "--strategy", "t1", "--dp", "local")
+    assert code == 0 and "3 Gaussian releases (--dp local" in out, err

@@ -12,7 +12,7 @@
     [task]      # the task's knobs (scenes_per_client, eval_frames, ...)
     scenes_per_client = 5
 
-    [method.a2]                  # per-method overrides: any [run] key, plus model/task/codec = {...}
+    [method.a2]                  # per-method overrides: any [run] key, plus model/task/codec/aggregate/privacy = {...}
     rounds = 12                  # a2 at R rounds of two phases against t1 at 2R rounds: equal local compute
     [method.normselect2]         # an explicit strategy for a label that is not one of the paper's
     strategy = "normselect"
@@ -34,7 +34,9 @@ from typing import Any
 from modfl.core.rundir import dump_toml
 from modfl.errors import ConfigError
 
-SECTIONS = ("run", "model", "task", "codec")
+SECTIONS = ("run", "model", "task", "codec", "aggregate", "privacy")
+#: the tables a method may override besides [run] (and written into a run's config only when set)
+_TABLES = ("model", "task", "codec", "aggregate", "privacy")
 # [run] keys that are the suite's business, not the user's: where runs go and what they are called
 _RUNNER_OWNED = ("out", "name", "seed")
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -128,13 +130,14 @@ def _parse_method(label: str, table: dict | None, where: str) -> Method:
         params = {**implied, **params}
     elif not isinstance(strategy, str):
         raise ConfigError(f"{where} [method.{label}] strategy must be a plugin name string")
-    overrides: dict[str, dict[str, Any]] = {"run": {}, "model": {}, "task": {}, "codec": {}}
-    for sec in ("model", "task", "codec"):
+    overrides: dict[str, dict[str, Any]] = {"run": {}, **{sec: {} for sec in _TABLES}}
+    for sec in _TABLES:
         if sec in table:
             overrides[sec] = _table(table.pop(sec), f"{where} [method.{label}] {sec}")
     for k, v in table.items():
         if isinstance(v, dict):
-            raise ConfigError(f"{where} [method.{label}]: unknown table {k!r}; allowed: params, model, task, codec")
+            raise ConfigError(f"{where} [method.{label}]: unknown table {k!r}; allowed: params, "
+                              f"{', '.join(_TABLES)}")
         if k in _RUNNER_OWNED:
             raise ConfigError(f"{where} [method.{label}] {k}: set by the suite runner; remove it")
         overrides["run"][k] = v
@@ -210,7 +213,7 @@ def run_config(shared: dict[str, dict[str, Any]], method: Method, seed: int) -> 
     cfg["run"]["seed"] = seed
     cfg["run"]["name"] = f"seed{seed}"
     cfg["strategy"] = {"name": method.strategy, **method.params}
-    keep = ("run", "model", "strategy", "task") + (("codec",) if cfg["codec"] else ())
+    keep = ("run", "model", "strategy", "task") + tuple(sec for sec in ("codec", "aggregate", "privacy") if cfg[sec])
     return {k: cfg[k] for k in keep}
 
 

@@ -82,10 +82,11 @@ class _UnitSamples(Mapping):
 
 def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Sequence[str] | None,
                      options: Mapping[str, object] | None = None, seed: int = 0,
-                     codec: Mapping[str, str] | None = None) -> list[dict]:
+                     codec: Mapping[str, str] | None = None, privacy=None) -> list[dict]:
     """One row per method. `options` are strategy parameters as `modfl train` takes them (`--phi 3`): each method
     gets those its strategy declares, and an option no method's strategy declares is an error. `codec`: a `[codec]`
-    table (up, down, policy); then each row is the billed bytes of a run with those codecs (`codec_cost`)."""
+    table (up, down, policy); then each row is the billed bytes of a run with those codecs (`codec_cost`).
+    `privacy`: a `PrivacySpec`; then each row also has the run's Gaussian releases (`dp_releases`, `privacy_cost`)."""
     ctx, state = context_for(model_name, preset, clients, rounds, seed, with_state=True)
     codecs = parse_codecs(codec, ctx.modules) if codec else None
     codecs = codecs if codecs is not None and codecs.active else None
@@ -123,6 +124,11 @@ def estimate_methods(model_name, preset, clients: int, rounds: int, methods: Seq
         rows.append({"method": strat.label() if method == name else method, "strategy": name,
                      "bytes_low": est.low, "bytes_high": est.high, "gb_low": est.low / 1e9, "gb_high": est.high / 1e9,
                      "exact": est.exact, "formula": est.formula, "note": est.note})
+        if privacy is not None and privacy.active:
+            from modfl.reporting.privacy_cost import planned_releases
+            fresh = spec.factory(**params)
+            fresh.setup(ctx)
+            rows[-1]["dp_releases"] = planned_releases(fresh, ctx, state, privacy)
     unused = sorted(set(options) - used)
     if unused:
         raise ConfigError(f"unknown option(s) {', '.join('--' + k.replace('_', '-') for k in unused)} for the methods "
