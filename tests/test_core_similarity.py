@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from modfl.core import federation as federation_mod
+from modfl.core import aggregator as aggregator_mod
 from modfl.core.accumulator import UpdateAccumulator, UpdateRejected
 from modfl.core.numerics import dot64, sq_norms64
 from modfl.core.params import resolve_params
@@ -224,7 +224,8 @@ class _Recording(UpdateAccumulator):
 @pytest.mark.parametrize("buffers", [False, True])
 def test_federation_measures_trainable_parameters_unless_asked(monkeypatch, buffers):
     _Recording.log = []
-    monkeypatch.setattr(federation_mod, "UpdateAccumulator", _Recording)
+    # the default rule (core/aggregator.py: the mean) builds the accumulator of every phase
+    monkeypatch.setattr(aggregator_mod, "UpdateAccumulator", _Recording)
     extra = {"zeta": 2, "similarity_buffers": True} if buffers else {"zeta": 2}
     asm = toy_federation("adaptive", clients=3, rounds=2, extra=extra)
     fed = asm.federation

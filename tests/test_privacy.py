@@ -127,10 +127,11 @@ def test_target_epsilon_stops_before_it_would_be_exceeded():
     assert fed.summary()["privacy"]["epsilon"] <= target
 
 
-def test_a_resumed_dp_run_is_bitwise(tmp_path):
+@pytest.mark.parametrize("mode", ["central", "local"])
+def test_a_resumed_dp_run_is_bitwise(tmp_path, mode):
     from modfl.session import launch, resume_run
     flags = {"model": "toy", "strategy": "fedavg", "clients": 4, "rounds": 2, "eval_every": 0, "out": str(tmp_path),
-             "dp": "local", "noise_multiplier": 1.0, "clip": 0.05, "name": "short"}
+             "dp": mode, "noise_multiplier": 1.0, "clip": 0.05, "name": "short"}
     asm, d = launch(resolve_config(flags, {"samples_per_client": 24}, None))
     asm.federation.run()
     asm.federation._checkpoint(1)
@@ -138,9 +139,10 @@ def test_a_resumed_dp_run_is_bitwise(tmp_path):
     unlock_dir(d)
     asm, d = resume_run(d, {"rounds": 4}, {})
     asm.federation.run()
-    full = _run(rounds=4, dp="local", noise_multiplier=1.0, clip=0.05)
+    full = _run(rounds=4, dp=mode, noise_multiplier=1.0, clip=0.05)
     assert all(torch.equal(asm.federation.global_state[k], full.global_state[k]) for k in full.global_state)
-    assert asm.federation.summary()["privacy"]["releases"] == 4
+    assert asm.federation.summary()["privacy"] == full.summary()["privacy"]
+    assert full.summary()["privacy"]["releases"] == (8 if mode == "central" else 4)
 
 
 @pytest.mark.parametrize("flags,msg", [({"dp": "central", "aggregate": "median"}, "drop --aggregate"),
