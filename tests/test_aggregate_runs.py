@@ -166,6 +166,6 @@ def test_robust_rules_stay_with_the_clean_run(rule, scale):
     w0 = toy_federation("fedavg", rounds=0, clients=5).federation.global_state
     hit = _attacked(rule, scale)
     # the attacked run ends closer to the clean run than the clean run moved from the initial model, and scores
-    # within 2 % of its mse (measured: 0.3 % to 1.1 %; the mean's is 1.5e8 times the clean one at x -1e3)
+    # within 2 % of its mse (measured: 0.03 % to 0.9 %; the mean's is 1.5e8 times the clean one at x -1e3)
     assert _dist(hit.global_state, clean.global_state) < 0.7 * _dist(clean.global_state, w0)
     assert hit.state.last_eval["test/mse"] == pytest.approx(clean.state.last_eval["test/mse"], rel=0.02)
