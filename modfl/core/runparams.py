@@ -62,8 +62,16 @@ AGGREGATE_PARAMS: tuple[Param, ...] = (
           "side), krum:F[:M]"),
 )
 AGGREGATE_FLAGS: dict[str, str] = {"aggregate": "rule"}
+
+
+def _table_flag_help(p: Param) -> str:
+    """A table key's help for its flag, naming the table's default (the flag's own default is "not given")."""
+    shown = "none" if p.default is None else f"{p.default:g}" if isinstance(p.default, float) else p.default
+    return f"{p.help} (default {shown})"
+
+
 AGGREGATE_FLAG_PARAMS: tuple[Param, ...] = tuple(
-    Param(flag, str, None, p.help, nullable=True) for flag, key in AGGREGATE_FLAGS.items()
+    Param(flag, str, None, _table_flag_help(p), nullable=True) for flag, key in AGGREGATE_FLAGS.items()
     for p in AGGREGATE_PARAMS if p.name == key)
 # `[privacy]`: user-level DP-FedAvg (docs/architecture.md, "Differential privacy"; modfl.core.privacy). Part of the
 # run's identity when mode is not none.
@@ -79,7 +87,8 @@ PRIVACY_PARAMS: tuple[Param, ...] = (
 PRIVACY_FLAGS: dict[str, str] = {"dp": "mode", "noise_multiplier": "noise_multiplier", "clip": "clip",
                                  "delta": "delta", "target_epsilon": "target_epsilon"}
 PRIVACY_FLAG_PARAMS: tuple[Param, ...] = tuple(
-    Param(flag, p.type, None, p.help, nullable=True, min=p.min, max=p.max) for flag, key in PRIVACY_FLAGS.items()
+    Param(flag, p.type, None, _table_flag_help(p), nullable=True, min=p.min, max=p.max)
+    for flag, key in PRIVACY_FLAGS.items()
     for p in PRIVACY_PARAMS if p.name == key)
 # every flag that sets a key of a table other than [run]: flag -> (table, key, the key's default)
 TABLE_FLAGS: dict[str, tuple[str, str, object]] = {
