@@ -101,7 +101,7 @@ def test_report_uses_the_recorded_vocabulary_of_any_task(tmp_path):
     rep = build_report(runs, order=["t1", "a2", "m35"])
     assert rep.metric == "reward" and rep.splits == ["kitchen", "garage", "mean"] and rep.headline_split == "mean"
     assert headers(rep) == ["method", "seeds", "Kitchen reward", "Garage reward", "Mean reward", "comm. GB",
-                            "comp. s", "mean reward @ 1 GB", "mean reward last-3 mean"]
+                            "comp. s", "mean reward @ 1 GB", "mean reward last-3 mean", "frontier"]
     assert "a2 leads with mean reward 7.00" in rep.verdict
     cols = next(csv.reader(io.StringIO(to_csv(rep))))
     assert cols[3:9] == ["kitchen_reward_mean", "kitchen_reward_std", "garage_reward_mean", "garage_reward_std",
