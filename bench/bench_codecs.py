@@ -25,17 +25,9 @@ from modfl.core.coding import KeySpace, decode_message, encode_message
 from modfl.core.partition import is_travelling
 from modfl.models.economicgrasp_plugin import PLUGIN as ECONOMICGRASP
 
+from bench_aggregation import interleaved_best     # bench/: the same best-of-repeats, interleaved
+
 CODECS = ("fp16", "bf16", "int8", "int8:stochastic", "topk:0.01")
-
-
-def best_of(fns, repeats):
-    best = [float("inf")] * len(fns)
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
-            fn()
-            best[i] = min(best[i], time.perf_counter() - t0)
-    return best
 
 
 def paper_update(seed=0):
@@ -56,7 +48,7 @@ def codec_rows(update, space, repeats):
         codecs = parse_codec_map(spec)
         residual = {}
         msg, _ = encode_message(update, keys, space, codecs, (0, 1), residual)
-        copy_s, enc_s, dec_s = best_of([
+        copy_s, enc_s, dec_s = interleaved_best([
             lambda: {k: v.clone() for k, v in update.items()},
             lambda: encode_message(update, keys, space, codecs, (0, 1), residual),
             lambda: decode_message(msg, keys, space, codecs, "bench")], repeats)
@@ -86,7 +78,7 @@ def aggregation_row(update, space, key_module, clients, repeats):
         for c, m in enumerate(msgs):
             acc.add(c, 10 + c, decode_message(m, keys, space, int8, "bench")[0])
         acc.finalize()
-    return best_of([plain, coded], repeats)
+    return interleaved_best([plain, coded], repeats)
 
 
 def main():

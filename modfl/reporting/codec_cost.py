@@ -30,6 +30,17 @@ def _fake_similarity(ctx: StrategyContext, coding: ServerCoding, cheap_first: bo
     return {m: 1.0 - i / (len(ranked) + 1) for i, m in enumerate(ranked)}
 
 
+def dry_result(r: int, phase, plan, state: Mapping[str, torch.Tensor], similarity: Mapping[str, float]) -> PhaseResult:
+    """What a planned phase tells its strategy when nothing trains (dry runs: `modfl cost`): uniform weights, the given
+    S_m for the uploaded modules, zero updates and spreads."""
+    zeros = {k: 0.0 for k in plan.upload}
+    return PhaseResult(round=r, phase=phase, participants=plan.clients,
+                       weights={c: 1.0 / len(plan.clients) for c in plan.clients},
+                       similarity={m: similarity[m] for m in plan.uploaded} if phase.similarity else {},
+                       update={k: torch.zeros(state[k].shape) for k in plan.upload},
+                       key_sq_norm_weighted=zeros, key_sq_norm_mean=dict(zeros))
+
+
 def simulate_bytes(strategy, ctx: StrategyContext, state: Mapping[str, torch.Tensor], codecs: Codecs,
                    cheap_first: bool = True, asked: list | None = None) -> int:
     """The ledger total of a run of `strategy` (already `setup(ctx)`) with `codecs`, without training. `asked`, when
@@ -47,11 +58,5 @@ def simulate_bytes(strategy, ctx: StrategyContext, state: Mapping[str, torch.Ten
             coding.delivered(plan.broadcast, plan.clients)
             if phase.similarity and asked is not None:
                 asked.append(True)
-            zeros = {k: 0.0 for k in plan.upload}
-            result = PhaseResult(round=r, phase=phase, participants=plan.clients,
-                                 weights={c: 1.0 / len(plan.clients) for c in plan.clients},
-                                 similarity={m: similarity[m] for m in plan.uploaded} if phase.similarity else {},
-                                 update={k: torch.zeros(state[k].shape) for k in plan.upload},
-                                 key_sq_norm_weighted=zeros, key_sq_norm_mean=dict(zeros))
-            phase = strategy.end_phase(r, phase, result)
+            phase = strategy.end_phase(r, phase, dry_result(r, phase, plan, state, similarity))
     return total

@@ -12,7 +12,8 @@ import torch
 
 from modfl.core.plan import plan_phase
 from modfl.core.privacy import PrivacySpec
-from modfl.core.strategy import PhaseResult, StrategyContext
+from modfl.core.strategy import StrategyContext
+from modfl.reporting.codec_cost import dry_result
 
 
 def planned_releases(strategy, ctx: StrategyContext, state: Mapping[str, torch.Tensor], spec: PrivacySpec) -> int:
@@ -24,11 +25,5 @@ def planned_releases(strategy, ctx: StrategyContext, state: Mapping[str, torch.T
         while phase is not None:
             plan = plan_phase(ctx, phase, where=f"strategy {strategy.label()}, round {r}")
             total += spec.releases(bool(plan.upload), phase.similarity)
-            zeros = {k: 0.0 for k in plan.upload}
-            result = PhaseResult(round=r, phase=phase, participants=plan.clients,
-                                 weights={c: 1.0 / len(plan.clients) for c in plan.clients},
-                                 similarity={m: similarity[m] for m in plan.uploaded} if phase.similarity else {},
-                                 update={k: torch.zeros(state[k].shape) for k in plan.upload},
-                                 key_sq_norm_weighted=zeros, key_sq_norm_mean=dict(zeros))
-            phase = strategy.end_phase(r, phase, result)
+            phase = strategy.end_phase(r, phase, dry_result(r, phase, plan, state, similarity))
     return total
