@@ -77,15 +77,12 @@ def train(
     if resume is not None:
         if config is not None:
             raise ConfigError("--resume takes the run's own config.toml; do not pass --config with it")
-        asm, run_dir = resume_run(resume, flags, extra, hooks=display.hooks())
+        asm, run_dir = resume_run(resume, flags, extra, observers=[display])
     else:
-        asm, run_dir = start_run(resolve_config(flags, extra, config), hooks=display.hooks())
+        asm, run_dir = start_run(resolve_config(flags, extra, config), observers=[display])
     _run_dir = run_dir          # for the resume hint if the run is interrupted
-    fed = asm.federation
-    display.metric, display.modules = asm.task.primary_metric, tuple(asm.partition.names)
-    with display.live(total_rounds=fed.rounds, start_round=fed.state.next_round, clients=len(fed.client_ids)):
-        fed.run()
-    # the same ending as modfl.train(): final model and ledger, summary.json, plots
+    asm.federation.run()        # the display is an observer: its progress bar lasts from run_start to close
+    # the same ending as modfl.train(): final model and ledger, summary.json, the observers' run end
     summary = finish_run(asm, run_dir)
     if as_json:
         sys.stdout.write(json.dumps(summary) + "\n")

@@ -24,7 +24,7 @@ def _help(p: Param) -> str:
         bounds.append(f">= {p.min:g}")
     if p.max is not None:
         bounds.append(f"<= {p.max:g}")
-    facts = [] if "(default" in p.help or p.default == "" else [
+    facts = [] if "(default" in p.help or p.default in ("", ()) else [
         "default " + ("none" if p.default is None else repr(p.default) if isinstance(p.default, str) else f"{p.default:g}")]
     facts += bounds
     # parentheses, not brackets: typer's help is rich markup, where [...] would be taken for a style tag
@@ -45,7 +45,7 @@ def run_options(exclude: Iterable[str] = ()) -> Callable:
         own = [q for q in sig.parameters.values() if q.name != "run"]
         generated = [inspect.Parameter(_PREFIX + p.name, inspect.Parameter.KEYWORD_ONLY,
                                        default=typer.Option(None, p.flag, help=_help(p), show_default=False),
-                                       annotation=Optional[p.type]) for p in params]
+                                       annotation=Optional[str if p.type is list else p.type]) for p in params]
 
         @functools.wraps(fn)
         def wrapper(*args: Any, **kwargs: Any):

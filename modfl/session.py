@@ -13,6 +13,7 @@ re-run. Layout:
     [codec]     up, down, policy (docs/architecture.md, "Codecs")
     [aggregate] rule (docs/architecture.md, "Robust aggregation")
     [privacy]   mode, noise_multiplier, clip, delta, target_epsilon (docs/architecture.md, "Differential privacy")
+    [log]       suite, method and the options of the observers [run] log names (docs/tracking.md)
 
 Every entry point - `modfl train` on any transport, `modfl drop serve`, Flower's simulation and deployment ServerApp,
 `modfl.train()` and every resume - goes through `launch`, so one bad config gets one message wherever it is given.
@@ -25,7 +26,7 @@ import datetime as _dt
 import shutil
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import torch
 
@@ -33,21 +34,24 @@ from modfl.core import plugins
 from modfl.core.checks import check_device, check_writable_dir, mem_available
 from modfl.core.aggregator import parse_aggregator
 from modfl.core.codecspec import parse_codecs
-from modfl.core.federation import Federation, Hooks
+from modfl.core.federation import Federation
+from modfl.core.observer import Observer, Observers, RunEnd
 from modfl.core.locks import lock_dir, unlock_dir
 from modfl.core.nodes import build_task, knobs, make_node, run_codecs
 from modfl.core.params import Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
 from modfl.core.privacy import Privacy, PrivacySpec
-from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, PRIVACY_FLAGS,
+from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, LOG_PARAMS, PRIVACY_FLAGS,
                                   PRIVACY_PARAMS, TABLE_FLAGS, DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
 from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
-SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate", "privacy")
+SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate", "privacy", "log")
+# the observers every run has, before the ones [run] log names (the plot writer: a logger may upload its plots)
+BUILTIN_OBSERVERS = ("plots",)
 # keys of `flags` that name plugins rather than run parameters
 PLUGIN_FLAGS = ("model", "strategy", "preset")
 
@@ -116,7 +120,8 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
     run = resolve_params(RUN_PARAMS, run_given, f"{where_file} [run]")
     trspec = plugins.load("transports", run["transport"])  # unknown or broken: one line listing the known ones
-    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
+    sections = {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params,
+                "log": log_params(run["log"], f"{where_file} [run] log")}
     given = {sec: knobs(base[sec]) for sec in sections}
     if flags.get("transport") and flags["transport"] != base["run"].get("transport", flags["transport"]):
         # the file's [transport] options belong to the transport it named; another one starts from its own defaults
@@ -133,9 +138,38 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "codec": resolve_codec(base["codec"], flags, where_file),
         "aggregate": resolve_aggregate(base["aggregate"], flags, where_file),
         "privacy": resolve_privacy(base["privacy"], flags, where_file),
+        "log": resolve_params(sections["log"], given["log"], f"{where_file} [log]"),
     }
     run_privacy(config)         # DP and the rule agree
     return config
+
+
+def log_params(names: list[str], where: str) -> tuple[Param, ...]:
+    """The `[log]` table's parameters: modfl's own (suite, method) and those of each observer `[run] log` names,
+    whose packages must be importable (a missing one is refused here, before any run directory is made)."""
+    import importlib.util
+    params = list(LOG_PARAMS)
+    for name in names:
+        if name in BUILTIN_OBSERVERS:
+            raise ConfigError(f"{where}: {name} is always on; remove it from --log")
+        spec = plugins.load("observers", name)
+        missing = [m for m in spec.requires if importlib.util.find_spec(m) is None]
+        if missing:
+            raise ConfigError(f"--log {name} needs the {', '.join(missing)} package; install it: "
+                              f"{spec.install or 'pip install ' + ' '.join(missing)}")
+        params.extend(spec.params)
+    return tuple(params)
+
+
+def build_observers(config: Mapping[str, Any], extra: Sequence[Observer] = ()) -> Observers:
+    """The run's observers: the built-in ones, then `extra` (an entry point's own: the CLI's display, the ones
+    given to modfl.train), then one per name in `[run] log`, each built from its options in `[log]`."""
+    log = config.get("log") or {}
+
+    def made(name: str) -> Observer:
+        spec = plugins.load("observers", name)
+        return spec.factory(**{p.name: log.get(p.name, p.default) for p in spec.params})
+    return Observers([*(made(n) for n in BUILTIN_OBSERVERS), *extra, *(made(n) for n in config["run"]["log"])])
 
 
 def resolve_codec(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
@@ -273,7 +307,7 @@ class Assembled:
     (`TransportSpec.kind`): client nodes only for an in-process one, none for one that spawns its client programs or
     whose remote clients connect (then no client data is read here at all)."""
 
-    def __init__(self, config: dict, run_dir: Path | None, hooks: Hooks | None = None, link: Any = None,
+    def __init__(self, config: dict, run_dir: Path | None, observers: Sequence[Observer] = (), link: Any = None,
                  threads: int = 0):
         """`link`: a remote transport's connection to its clients (a Flower Grid, a drop server's home).
         `threads` > 0 overrides the config's thread choice (a resumed auto run reuses the count it started with)."""
@@ -302,7 +336,7 @@ class Assembled:
             partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=run["seed"],
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
-            hooks=hooks, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
+            observers=build_observers(config, observers), config=config, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
             codecs=self.codecs, aggregator=run_aggregator(config), privacy=run_privacy(config))
 
     def _transport(self, ctx: TransportContext, link: Any):
@@ -383,7 +417,7 @@ def _recorded_threads(rd: RunDir, config: dict) -> int:
     return int(info.get("threads", 0) or 0) if isinstance(info, dict) else 0
 
 
-def launch(config: dict, *, at: Path | None = None, hooks: Hooks | None = None, link: Any = None
+def launch(config: dict, *, at: Path | None = None, observers: Sequence[Observer] = (), link: Any = None
            ) -> tuple[Assembled, Path]:
     """Check, make or reopen the run directory, assemble, and either check the first phase (a fresh run) or restore
     the last checkpoint (a run directory that already holds this run). A refused fresh start leaves no directory.
@@ -395,7 +429,7 @@ def launch(config: dict, *, at: Path | None = None, hooks: Hooks | None = None, 
     rd, fresh, made = _run_dir(config, at)
     try:
         lock_dir(rd.path, "run directory")     # one writer at a time (a second resume is refused, naming the first)
-        asm = Assembled(config, rd.path, hooks, link=link, threads=0 if fresh else _recorded_threads(rd, config))
+        asm = Assembled(config, rd.path, observers, link=link, threads=0 if fresh else _recorded_threads(rd, config))
         if fresh:
             asm.federation.check_first_phase()
         else:
@@ -418,9 +452,9 @@ def _as_written(config: dict) -> dict:
     return {sec: {k: v for k, v in vals.items() if v is not None} for sec, vals in config.items()}
 
 
-def start_run(config: dict, hooks: Hooks | None = None, link: Any = None) -> tuple[Assembled, Path]:
+def start_run(config: dict, observers: Sequence[Observer] = (), link: Any = None) -> tuple[Assembled, Path]:
     """A new run directory under [run] out (`launch` with no fixed directory)."""
-    return launch(config, hooks=hooks, link=link)
+    return launch(config, observers=observers, link=link)
 
 
 def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any]) -> dict:
@@ -442,6 +476,11 @@ def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, A
     changed = {k: RUN_PARAM[k].coerce(v, f"--resume {rd.path}") if k in RUN_PARAM else v for k, v in flags.items()
                if v is not None and k not in PLUGIN_FLAGS and _stored_value(stored, k) != v}
     bad = sorted(set(changed) - RESUME_MUTABLE)
+    # the loggers' options ([log]) never change what a run computes: a resume may give them (--mlflow-uri)
+    log_names = changed.get("log", RUN_PARAM["log"].coerce(stored["run"].get("log", ()), str(rd.config)))
+    log_ps = log_params(log_names, f"--resume {rd.path}: --log")
+    log_extra = {k: v for k, v in extra.items() if any(p.name == k for p in log_ps)}
+    extra = {k: v for k, v in extra.items() if k not in log_extra}
     if bad or extra:
         names = [f"--{k.replace('_', '-')}" for k in [*bad, *extra]]
         raise ConfigError(f"--resume {rd.path}: {', '.join(names)} cannot change when resuming "
@@ -453,6 +492,9 @@ def resume_config(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, A
                           f"completed; give --rounds {done} or more")
     config = resolve_config({}, {}, rd.config)
     config["run"].update(changed)
+    if "log" in changed or log_extra:
+        kept = {p.name: config["log"][p.name] for p in log_ps if p.name in config["log"]}
+        config["log"] = resolve_params(log_ps, {**kept, **log_extra}, f"--resume {rd.path} [log]")
     if "transport" in changed and changed["transport"] != stored["run"].get("transport"):
         config = with_transport(config, changed["transport"])
     return config
@@ -469,14 +511,14 @@ def _stored_value(stored: Mapping[str, Any], flag: str) -> Any:
 
 
 def resume_run(run_dir: Path, flags: Mapping[str, Any], extra: Mapping[str, Any],
-               hooks: Hooks | None = None) -> tuple[Assembled, Path]:
+               observers: Sequence[Observer] = ()) -> tuple[Assembled, Path]:
     """Continue the run in `run_dir` from its last checkpoint (no latest.json: killed during round 0, started over)."""
-    return launch(resume_config(run_dir, flags, extra), at=RunDir(run_dir).path, hooks=hooks)
+    return launch(resume_config(run_dir, flags, extra), at=RunDir(run_dir).path, observers=observers)
 
 
 def finish_run(asm: Assembled, run_dir: Path) -> dict:
-    """Everything a run writes once its rounds are done: final model and ledger, summary.json, plots; the summary."""
-    from modfl.reporting.plots import write_plots
+    """Everything a run writes once its rounds are done: final model and ledger, summary.json; then the observers'
+    run end (the plots, the loggers' artifacts) and close. Returns the summary."""
     fed = asm.federation
     fed.save_final()            # first: iso's final client models come from the transport
     asm.transport.close()       # e.g. Flower delivers the last broadcast and ends its simulation
@@ -485,13 +527,18 @@ def finish_run(asm: Assembled, run_dir: Path) -> dict:
                     "run_dir": str(run_dir)})
     rd = RunDir(run_dir)
     rd.write_json(rd.summary, summary)
-    write_plots(run_dir, fed.metrics_lines, fed.ledger, asm.partition.names, asm.task.primary_metric)
-    unlock_dir(run_dir)
+    try:
+        fed.observers.emit("run_end", RunEnd(summary=summary, run_dir=Path(run_dir), lines=tuple(fed.metrics_lines),
+                                             ledger=fed.ledger, modules=tuple(asm.partition.names),
+                                             primary_metric=asm.task.primary_metric))
+    finally:
+        fed.observers.close()
+        unlock_dir(run_dir)
     return summary
 
 
 def train(config: Mapping[str, Any] | str | Path, *, resume: str | Path | None = None,
-          hooks: Hooks | None = None, on_start=None) -> dict:
+          observers: Sequence[Observer] = (), on_start=None) -> dict:
     """Run a federation from a config and return its summary; what `modfl train --config` does, minus the display.
 
     `config` is a dict in the config-file layout (`[run]`, `[model]`, `[strategy]`, `[task]`: missing keys take
@@ -502,10 +549,10 @@ def train(config: Mapping[str, Any] | str | Path, *, resume: str | Path | None =
     if resume is not None:
         if config is not None:
             raise ConfigError("resume takes the run's own config.toml; do not pass a config with it")
-        asm, run_dir = resume_run(Path(resume), {}, {}, hooks=hooks)
+        asm, run_dir = resume_run(Path(resume), {}, {}, observers=observers)
     else:
         cfg = resolve_config({}, {}, Path(config)) if isinstance(config, (str, Path)) else resolve_config_dict(config)
-        asm, run_dir = start_run(cfg, hooks=hooks)
+        asm, run_dir = start_run(cfg, observers=observers)
     if on_start is not None:
         on_start(asm, run_dir)
     asm.federation.run()

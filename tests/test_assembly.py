@@ -152,6 +152,7 @@ LAYERS = [
     ("core", ("modfl.errors", "modfl.core")),
     ("plugins and libraries", ("modfl.strategies", "modfl.models", "modfl.grasp", "modfl.transports",
                                "modfl.engines", "modfl.codecs", "modfl.aggregators", "modfl.privacy", "modfl.reporting",
+                               "modfl.tracking",
                                "modfl.testing")),
     ("assembly", ("modfl.session",)),
     ("experiments", ("modfl.experiments",)),

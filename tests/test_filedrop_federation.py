@@ -343,7 +343,7 @@ def test_malformed_coded_updates_are_quarantined_with_reasons_and_change_nothing
 
 def test_drop_cli_federation_equals_memory_and_status_shows_it(tmp_path, memory_run):
     # c1 enrols with a cap above what it holds: its weight is what it claims (24), so the run is still the memory one
-    fed = DropFed(tmp_path, samples={"c0": 24, "c1": 30})
+    fed = DropFed(tmp_path, samples={"c0": 24, "c1": 30}, flags=("--log", "tensorboard"))
     assert "no phase published yet" in fed.status()
     assert "waiting for c0, c1" in ok(fed.serve())
     assert "trained 1 phase" in ok(fed.client("c0"))
@@ -371,6 +371,10 @@ def test_drop_cli_federation_equals_memory_and_status_shows_it(tmp_path, memory_
     status = fed.status()
     assert "2 of 2 round(s) complete, finished" in status
     assert "latest score (after round 1): test accuracy " in status
+    # every server step is its own process, logging to TensorBoard: each point once, none missing (docs/tracking.md)
+    from modfl.tracking.tensorboard import read_scalars
+    tb = read_scalars(fed.run / "tensorboard")
+    assert [s for s, _ in tb["eval/test/accuracy"]] == [2] and [s for s, _ in tb["loss/full"]] == [1, 2]   # eval: the end
     assert sum(ln.count("accepted") for ln in status.splitlines()) == 4
     # a finished federation is finished: another server step changes nothing, a client step has nothing to do
     shutil.copyfile(fed.run / "final.safetensors", tmp_path / "before.safetensors")

@@ -47,7 +47,8 @@ def test_flower_simulation_equals_memory_engine_and_resumes(modfl_bin, tmp_path,
     from the nodes) and back to fresh nodes on resume, still bitwise the memory engine."""
     mem2, mem3 = _mem(tmp_path / "m2", 2, codec), _mem(tmp_path / "m3", 3, codec)
     cfg = mem2 / "config.toml"
-    s = _flower(modfl_bin, ["--config", str(cfg), "--transport", "flower", "--out", str(tmp_path / "f")])
+    s = _flower(modfl_bin, ["--config", str(cfg), "--transport", "flower", "--out", str(tmp_path / "f"),
+                            "--log", "tensorboard"])
     fl = Path(s["run_dir"])
     assert _same_model(fl / "final.safetensors", mem2 / "final.safetensors")
     assert (fl / "ledger.csv").read_text() == (mem2 / "ledger.csv").read_text()
@@ -68,5 +69,9 @@ def test_flower_simulation_equals_memory_engine_and_resumes(modfl_bin, tmp_path,
     # resumed on Flower for a third round: the end of an uninterrupted 3-round run
     s3 = _flower(modfl_bin, ["--resume", str(fl), "--rounds", "3"])
     assert s3["rounds_completed"] == 3
+    # the ServerApp's observers: TensorBoard's series once per step across the run and its resume
+    from modfl.tracking.tensorboard import read_scalars
+    tb = read_scalars(fl / "tensorboard")
+    assert [s for s, _ in tb["eval/test/accuracy"]] == [0, 1, 2, 3] and [s for s, _ in tb["loss/full"]] == [1, 2, 3]
     assert _same_model(fl / "final.safetensors", mem3 / "final.safetensors")
     assert (fl / "ledger.csv").read_text() == (mem3 / "ledger.csv").read_text()

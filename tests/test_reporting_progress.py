@@ -59,12 +59,11 @@ def test_round_line_of_a_gpd_run():
     console = Console(width=60, record=True)
     d = RunDisplay(console)
     sim = {"backbone": 0.1, "graspable": 0.5, "view": 0.9, "crop": 0.3, "grasp_head": 0.7}
-    hooks = d.hooks()
-    hooks.phase_end({"round": 3, "phase": "full", "loss": 2.5, "bytes_up": 4_000_000, "bytes_down": 0,
+    d.phase_end({"round": 3, "phase": "full", "loss": 2.5, "bytes_up": 4_000_000, "bytes_down": 0,
                      "bytes_cum": 9_000_000, "similarity": sim, "trained": list(sim), "uploaded": list(sim)})
-    hooks.phase_end({"round": 3, "phase": "partial", "loss": 2.25, "bytes_up": 1_000_000, "bytes_down": 5_000_000,
+    d.phase_end({"round": 3, "phase": "partial", "loss": 2.25, "bytes_up": 1_000_000, "bytes_down": 5_000_000,
                      "bytes_cum": 15_000_000, "similarity": {}, "trained": ["view", "crop"], "uploaded": ["view", "crop"]})
-    hooks.evaluated(_gpd_eval(3, 1.0))
+    d.evaluated(_gpd_eval(3, 1.0))
     out = console.export_text().splitlines()
     assert out == ["S_m below is per module in partition order: backbone graspable view crop grasp_head",
                    "round 3  loss 2.5 2.25  10 MB (Σ 15 MB)  S_m 0.10 0.50 0.90 0.30 0.70  full[all] "

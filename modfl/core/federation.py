@@ -7,10 +7,11 @@ broadcast, and checkpoints after every round so a killed run resumes to a bitwis
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -22,6 +23,7 @@ from modfl.core.codec import CodecMap, Codecs
 from modfl.core.coding import KeySpace, ServerCoding
 from modfl.core.interrupts import uninterrupted
 from modfl.core.ledger import CommLedger
+from modfl.core.observer import Observer, Observers, RunStart, moved_bytes
 from modfl.core.partition import ModulePartition, parameter_keys
 from modfl.core.plan import PhasePlan, build_context, plan_phase
 from modfl.core.privacy import CentralDP, Privacy
@@ -34,15 +36,6 @@ from modfl.core.task import Task
 from modfl.core.transport import PhaseWork, Transport
 from modfl.core.vocabulary import Vocabulary
 from modfl.errors import UserError
-
-
-@dataclass
-class Hooks:
-    """Progress callbacks (the CLI's rich display); all optional."""
-    phase_start: Callable[[int, int, Phase, int], None] | None = None
-    client_done: Callable[[int], None] | None = None
-    phase_end: Callable[[dict], None] | None = None
-    evaluated: Callable[[dict], None] | None = None
 
 
 @dataclass
@@ -59,7 +52,8 @@ class Federation:
     def __init__(self, *, model: nn.Module, task: Task, strategy: Strategy, transport: Transport,
                  partition: ModulePartition, global_state: dict[str, torch.Tensor], rounds: int, seed: int,
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
-                 hooks: Hooks | None = None, config_hash: str = "", eval_splits: Sequence[str] | None = None,
+                 observers: Observers | Sequence[Observer] = (), config: Mapping[str, Any] | None = None,
+                 config_hash: str = "", eval_splits: Sequence[str] | None = None,
                  client_samples: dict[int, int] | None = None, threads: int | None = None,
                  codecs: Codecs | None = None, aggregator: Aggregator | None = None,
                  privacy: Privacy | None = None):
@@ -82,7 +76,9 @@ class Federation:
         self.run_dir = self.rundir.path if self.rundir else None
         self.eval_every = eval_every
         self.budget_bytes = budget_bytes
-        self.hooks = hooks or Hooks()
+        # who watches the run (docs/architecture.md, "Observers"); they never change what it computes
+        self.observers = observers if isinstance(observers, Observers) else Observers(observers)
+        self.config = dict(config or {})
         self.config_hash = config_hash
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
         # S_m measures what training moved: the parameters; buffers travel and count as bytes, but not for S_m
@@ -108,7 +104,6 @@ class Federation:
     def check_first_phase(self) -> None:
         """Plan the next round's first phase on a copy of the strategy, so a strategy that names an unknown module
         (or key, or client) is refused before the untrained-model evaluation and before anything is trained."""
-        import copy
         probe = copy.deepcopy(self.strategy)
         plan = plan_phase(self.ctx, probe.begin_round(self.state.next_round),
                           where=f"strategy {self.strategy.label()}, round {self.state.next_round}")
@@ -125,16 +120,39 @@ class Federation:
 
     # -- the loop -----------------------------------------------------------------------------------------------------------
     def run(self) -> dict:
+        """Train the remaining rounds; the observers hear run_start first and, if the run ends by an exception or an
+        interrupt, run_aborted and close (a normal end's run_end and close come from session.finish_run)."""
+        try:
+            self.observers.emit("run_start", self.run_start_info())
+            return self._run()
+        except BaseException as e:
+            self.observers.emit("run_aborted", e)
+            self.observers.close()
+            raise
+
+    def run_start_info(self) -> RunStart:
+        vocab = Vocabulary.of(self.task)
+        return RunStart(config=copy.deepcopy(self.config), run_dir=self.run_dir, modules=tuple(self.partition.names),
+                        strategy=self.strategy.label(), codec=self.codec_summary(), clients=len(self.client_ids),
+                        rounds=self.rounds, start_round=self.state.next_round,
+                        history=tuple(copy.deepcopy(self.metrics_lines)), ledger=copy.deepcopy(self.ledger),
+                        primary_metric=self.task.primary_metric, vocabulary=vocab.to_json() if vocab else None)
+
+    def _run(self) -> dict:
         t_start = time.perf_counter() - self.state.wall_s
         if self.state.next_round == 0 and self.eval_every > 0 and not any(
                 ln.get("type") == "eval" and ln["round"] == -1 for ln in self.metrics_lines):
             # the untrained model's score, so every run shows what training gained (logged as round -1, 0 bytes)
             self._evaluate(-1, initial=True)
         for r in range(self.state.next_round, self.rounds):
+            t_round, cum0 = time.perf_counter(), self.ledger.total()
             if not self._run_round(r):
                 break
             self.state.next_round = r + 1
             self.state.wall_s = time.perf_counter() - t_start
+            self.observers.emit("round_end", r, {"bytes_cum": self.ledger.total(),
+                                                 "bytes_round": self.ledger.total() - cum0,
+                                                 "wall_s": time.perf_counter() - t_round})
             if self._eval_due(r):
                 self._evaluate(r)
             self._checkpoint(r)
@@ -160,9 +178,8 @@ class Federation:
             self._check_aggregation(r, plan)
             if self._privacy_stop(r, plan):
                 return False
-            if self.hooks.phase_start:
-                self.hooks.phase_start(r, pi, phase, len(plan.clients))
-            t0 = time.perf_counter()
+            self.observers.emit("phase_start", r, pi, phase, len(plan.clients))
+            t0, rows0 = time.perf_counter(), len(self.ledger.rows)
             result = self._run_phase(r, pi, plan)
             line = {
                 "type": "phase", "round": r, "phase_index": pi, "phase": phase.name,
@@ -182,8 +199,7 @@ class Federation:
                 line["epsilon"] = self.privacy.epsilon_after(self.state.dp_releases)
                 line["dp_releases"] = self.state.dp_releases
             self._log(line)
-            if self.hooks.phase_end:
-                self.hooks.phase_end(line)
+            self.observers.emit("phase_end", line, moved_bytes(self.ledger.rows[rows0:]))
             phase = self.strategy.end_phase(r, phase, result)
             pi += 1
         return True
@@ -296,8 +312,7 @@ class Federation:
                 bytes_up += self.ledger.record(r, pi, phase.name, "up", reply.client_id, counted)
             self.state.compute_s[reply.client_id] = self.state.compute_s.get(reply.client_id, 0.0) + reply.seconds
             client_metrics[reply.client_id] = dict(reply.metrics, seconds=reply.seconds, samples=reply.num_samples)
-            if self.hooks.client_done:
-                self.hooks.client_done(reply.client_id)
+            self.observers.emit("client_done", reply.client_id)
         return bytes_up, client_metrics, seen
 
     def _run_phase(self, r: int, pi: int, plan: PhasePlan) -> PhaseResult:
@@ -375,8 +390,7 @@ class Federation:
                         line[f"{s}/{key}"] = float(v)
         self.state.last_eval = line
         self._log(line)
-        if self.hooks.evaluated:
-            self.hooks.evaluated(line)
+        self.observers.emit("evaluated", line)
         return line
 
     # -- persistence ---------------------------------------------------------------------------------------------------------
@@ -391,6 +405,7 @@ class Federation:
         # a Ctrl-C or SIGTERM waits for the whole checkpoint, marker and clean-up included (modfl.core.interrupts)
         with uninterrupted():
             self._write_checkpoint(r)
+        self.observers.emit("checkpoint", r, self.rundir.latest)
 
     def _write_checkpoint(self, r: int) -> None:
         rd = self.rundir

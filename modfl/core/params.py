@@ -12,7 +12,7 @@ from typing import Any, Iterable, Mapping
 
 from modfl.errors import ConfigError
 
-_TYPES = {int: "int", float: "float", str: "str", bool: "bool"}
+_TYPES = {int: "int", float: "float", str: "str", bool: "bool", list: "list of names"}
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,8 @@ class Param:
                 if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
                     raise ValueError
                 v = int(value)
+            elif self.type is list:
+                v = _names(value)
             elif self.type is float:
                 if isinstance(value, bool):
                     raise ValueError
@@ -62,13 +64,25 @@ class Param:
                 v = str(value)
         except (TypeError, ValueError):
             raise ConfigError(f"{where}: {self.flag} must be {_TYPES[self.type]}, got {value!r}") from None
-        if self.choices is not None and v not in self.choices:
+        if self.choices is not None and (v not in self.choices if self.type is not list else
+                                         any(x not in self.choices for x in v)):
             raise ConfigError(f"{where}: {self.flag} must be one of {', '.join(map(str, self.choices))}; got {v!r}")
         if self.min is not None and v < self.min:
             raise ConfigError(f"{where}: {self.flag} must be >= {self.min:g}; got {v!r}")
         if self.max is not None and v > self.max:
             raise ConfigError(f"{where}: {self.flag} must be <= {self.max:g}; got {v!r}")
         return v
+
+
+def _names(value: Any) -> list[str]:
+    """A list parameter's value: a TOML list of names, or one comma-separated string (a command line's form)."""
+    items = value.split(",") if isinstance(value, str) else value
+    if not isinstance(items, (list, tuple)) or not all(isinstance(x, str) for x in items):
+        raise ValueError
+    out = [x.strip() for x in items if x.strip()]
+    if len(set(out)) != len(out):
+        raise ValueError
+    return out
 
 
 def resolve_params(params: Iterable[Param], given: Mapping[str, Any], where: str) -> dict[str, Any]:
@@ -91,7 +105,7 @@ def check_file_types(params: Iterable[Param], given: Mapping[str, Any], where: s
     by_name = {p.name: p for p in params}
     for k, v in given.items():
         p = by_name.get(k)
-        if p is not None and p.type is not str and isinstance(v, str):
+        if p is not None and p.type not in (str, list) and isinstance(v, str):
             raise ConfigError(f"{where}: {k} = {v!r} is a string; write it without quotes ({_TYPES[p.type]})")
 
 

@@ -28,6 +28,7 @@ GROUPS = {
     "transports": "modfl.transports",
     "codecs": "modfl.codecs",
     "aggregators": "modfl.aggregators",
+    "observers": "modfl.observers",
     "commands": "modfl.commands",
 }
 BUILTIN_DIST = "modfl"
@@ -189,8 +190,22 @@ class AggregatorSpec:
     arg_help: str = ""
 
 
+@dataclass(frozen=True)
+class ObserverSpec:
+    """An observer of runs (docs/plugins.md, "Observers"): `factory(**options)` returns a `modfl.core.observer.
+    Observer`; `options` are its declared `params`, which live in the run's `[log]` table (flags: `--<name>`, so give
+    them a prefix: `mlflow_uri`). `requires`: importable modules it needs; when one is missing, `--log NAME` is refused
+    in one line naming `install` (e.g. "pip install 'modfl[tracking]'") before any run directory is made."""
+    name: str
+    description: str
+    factory: Callable[..., Any]
+    params: tuple[Param, ...] = ()
+    requires: tuple[str, ...] = ()
+    install: str = ""
+
+
 SPEC_TYPES = {"strategies": StrategySpec, "models": ModelSpec, "tasks": TaskSpec, "transports": TransportSpec,
-              "codecs": CodecSpec, "aggregators": AggregatorSpec, "commands": CommandSpec}
+              "codecs": CodecSpec, "aggregators": AggregatorSpec, "observers": ObserverSpec, "commands": CommandSpec}
 
 
 @dataclass

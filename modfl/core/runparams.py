@@ -37,6 +37,8 @@ RUN_PARAMS: tuple[Param, ...] = (
           "plugins)"),
     Param("threads", int, 0, "CPU threads for training and evaluation (0: auto, the cores free when the run starts)",
           min=0, max=1024),
+    Param("log", list, (), "experiment loggers, comma-separated: tensorboard, mlflow, or an installed observer plugin "
+          "(docs/tracking.md); their options (--tensorboard-dir, --mlflow-uri, ...) go in [log]"),
 )
 RUN_PARAM = {p.name: p for p in RUN_PARAMS}
 
@@ -100,9 +102,17 @@ TABLE_FLAGS: dict[str, tuple[str, str, object]] = {
 # [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id
 # order whatever their arrival order), so a run may be resumed on another one; device and threads change float
 # reduction order at most, and a resumed auto-thread run reuses its recorded count.
-RESUME_MUTABLE = frozenset({"rounds", "eval_every", "budget_gb", "device", "transport", "threads"})
+RESUME_MUTABLE = frozenset({"rounds", "eval_every", "budget_gb", "device", "transport", "threads", "log"})
 # of those, the keys that do not change what a run computes at all (never compared when deciding a resume)
-RESUME_NOT_COMPARED = frozenset({"name", "out", "device", "transport", "threads"})
+RESUME_NOT_COMPARED = frozenset({"name", "out", "device", "transport", "threads", "log"})
+
+# `[log]`: options of the run's observers (docs/tracking.md). These two are modfl's own, set by `modfl experiment`
+# so every logger can say which suite and method a run belongs to; each observer plugin declares its own beside them
+# (`--mlflow-uri`). Never part of the run's identity: logging does not change what a run computes.
+LOG_PARAMS: tuple[Param, ...] = (
+    Param("suite", str, "", "the experiment suite this run belongs to (set by modfl experiment)"),
+    Param("method", str, "", "the suite's method label of this run (set by modfl experiment)"),
+)
 
 
 def check_preset(mspec, preset: str | None) -> str:

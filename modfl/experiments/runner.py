@@ -64,6 +64,8 @@ def config_differences(wanted: dict, stored: dict) -> dict[tuple[str, str], tupl
     records differently (keys the suite leaves to modfl's defaults are not compared)."""
     diff = {}
     for sec, vals in wanted.items():
+        if sec == "log":
+            continue        # the loggers' options never change what a run computes (a resume passes them on)
         for k, v in vals.items():
             if (sec, k) in _NOT_COMPARED or v is None:
                 continue
@@ -144,6 +146,11 @@ def train_command(st: RunStatus, threads: int | None = None) -> list[str]:
         cmd = base + ["--resume", str(run.run_dir)]
         for k, v in (st.changes or {}).items():
             cmd += [_FLAG[k], str(v)]
+        names = run.config["run"].get("log") or []
+        if names:       # the suite's loggers, also for a run started before the suite logged
+            cmd += ["--log", names if isinstance(names, str) else ",".join(names)]
+            for k, v in (run.config.get("log") or {}).items():
+                cmd += ["--" + k.replace("_", "-"), str(v)]
         return cmd + ["--json"]
     return base + ["--config", str(run.config_path), "--out", str(run.staging), "--name", run.run_dir.name, "--json"]
 

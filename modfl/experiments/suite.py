@@ -34,9 +34,9 @@ from typing import Any
 from modfl.core.rundir import dump_toml
 from modfl.errors import ConfigError
 
-SECTIONS = ("run", "model", "task", "codec", "aggregate", "privacy")
+SECTIONS = ("run", "model", "task", "codec", "aggregate", "privacy", "log")
 #: the tables a method may override besides [run] (and written into a run's config only when set)
-_TABLES = ("model", "task", "codec", "aggregate", "privacy")
+_TABLES = ("model", "task", "codec", "aggregate", "privacy", "log")
 # [run] keys that are the suite's business, not the user's: where runs go and what they are called
 _RUNNER_OWNED = ("out", "name", "seed")
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -98,7 +98,8 @@ class Suite:
                     continue
                 cfg = run_config(self.shared, m, s)
                 for (sec, key), v in forced.items():
-                    cfg[sec][key] = v
+                    cfg.setdefault(sec, {})[key] = v
+                _tracking(cfg, self.name, m.label, Path(out))
                 d = Path(out) / m.label / f"seed{s}"
                 runs.append(PlannedRun(m.label, s, d, d.parent / f"seed{s}.toml", cfg))
         return runs
@@ -213,8 +214,24 @@ def run_config(shared: dict[str, dict[str, Any]], method: Method, seed: int) -> 
     cfg["run"]["seed"] = seed
     cfg["run"]["name"] = f"seed{seed}"
     cfg["strategy"] = {"name": method.strategy, **method.params}
-    keep = ("run", "model", "strategy", "task") + tuple(sec for sec in ("codec", "aggregate", "privacy") if cfg[sec])
+    keep = ("run", "model", "strategy", "task") + tuple(sec for sec in ("codec", "aggregate", "privacy", "log")
+                                                        if cfg[sec])
     return {k: cfg[k] for k in keep}
+
+
+def _tracking(cfg: dict, suite: str, method: str, out: Path) -> None:
+    """A suite whose runs log (`[run] log`): every run says its suite and method, and MLflow runs share one store and
+    one experiment, `<out>/mlflow.db` / the suite's name, unless the suite names others (docs/tracking.md)."""
+    names = cfg["run"].get("log") or []
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    if not names:
+        return
+    log = cfg.setdefault("log", {})
+    log.setdefault("suite", suite)
+    log.setdefault("method", method)
+    if "mlflow" in names:
+        log.setdefault("mlflow_uri", f"sqlite:///{Path(out).resolve() / 'mlflow.db'}")
 
 
 def config_text(run: PlannedRun, suite: Suite) -> str:

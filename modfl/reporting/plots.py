@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from modfl.core.ledger import CommLedger  # noqa: E402
+from modfl.core.observer import Observer, RunEnd  # noqa: E402
+from modfl.core.plugins import ObserverSpec  # noqa: E402
 
 
 def write_plots(run_dir: Path, lines: list[dict], ledger: CommLedger, modules: Sequence[str], metric: str) -> list[Path]:
@@ -66,3 +68,17 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+class PlotWriter(Observer):
+    """The run's plots, written when the run ends (every run has this observer first, so a logger that uploads the
+    plots finds them)."""
+    name = "plots"
+
+    def run_end(self, end: RunEnd) -> None:
+        if end.run_dir is not None:
+            write_plots(end.run_dir, list(end.lines), end.ledger, end.modules, end.primary_metric)
+
+
+PLUGIN = ObserverSpec(name="plots", description="the run's PNG plots in <run dir>/plots (always on)",
+                      factory=PlotWriter)

@@ -8,15 +8,14 @@ per split, stays in `metrics.jsonl`, `summary.json` and `--json`; the screen sho
 
 from __future__ import annotations
 
-from contextlib import contextmanager
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from modfl.core.federation import Hooks
+from modfl.core.observer import Observer, RunStart
 
 _NOT_METRICS = ("type", "round", "bytes_cum")
 
@@ -47,8 +46,9 @@ def split_metrics(line: dict | None) -> dict[str, dict[str, float]]:
     return out
 
 
-class RunDisplay:
-    """The CLI's hooks into the federation loop.
+class RunDisplay(Observer):
+    """The CLI's observer of the federation loop (modfl.core.observer): a progress bar while the run lasts (from
+    run_start to close), one line per round.
 
     `metric` is the task's primary metric (`Task.primary_metric`), the one shown per split on each round's line; until
     it is set, the first metric each split reports is shown (every built-in task reports its primary metric first).
@@ -68,30 +68,27 @@ class RunDisplay:
         self._pending: list[dict] = []  # phase lines of the round whose line is not printed yet
         self._legend_shown = False
 
-    def hooks(self) -> Hooks:
-        return Hooks(phase_start=self._phase_start, client_done=self._client_done, phase_end=self._phase_end,
-                     evaluated=self._evaluated)
+    # -- events ---------------------------------------------------------------------------------------------------------
+    name = "display"
 
-    @contextmanager
-    def live(self, total_rounds: int, start_round: int, clients: int):
-        if self.quiet:
-            yield
+    def run_start(self, run: RunStart) -> None:
+        self.metric = run.primary_metric or self.metric
+        self.modules = tuple(run.modules) or self.modules
+        if self.quiet or self.progress is not None:
             return
         self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TimeElapsedColumn(), console=self.console, transient=False)
-        try:
-            with self.progress:
-                self._rounds = self.progress.add_task("rounds", total=total_rounds, completed=start_round)
-                self._clients = self.progress.add_task("clients", total=clients)
-                try:
-                    yield
-                finally:
-                    self._flush()  # the last round when it was not evaluated (e.g. a budget stop)
-        finally:
+        self.progress.start()
+        self._rounds = self.progress.add_task("rounds", total=run.rounds, completed=run.start_round)
+        self._clients = self.progress.add_task("clients", total=run.clients)
+
+    def close(self) -> None:
+        self._flush()  # the last round when it was not evaluated (e.g. a budget stop)
+        if self.progress is not None:
+            self.progress.stop()
             self.progress = None
 
-    # -- hooks ---------------------------------------------------------------------------------------------------------
-    def _phase_start(self, r, pi, phase, n):
+    def phase_start(self, r, pi, phase, n):
         if self._pending and self._pending[0]["round"] != r:
             self._flush()  # the previous round had no evaluation: its line is complete now
         if self.progress:
@@ -100,15 +97,15 @@ class RunDisplay:
             self.progress.update(self._clients, description=f"round {r} phase {phase.name} [{mods}]")
             self.progress.update(self._rounds, completed=r)
 
-    def _client_done(self, cid):
+    def client_done(self, cid):
         if self.progress:
             self.progress.advance(self._clients)
 
-    def _phase_end(self, line):
+    def phase_end(self, line, moved: Mapping[str, Mapping[str, int]] | None = None):
         self._pending.append(line)
         self._seen_modules.update(line.get("trained") or (), line.get("uploaded") or (), line.get("similarity") or ())
 
-    def _evaluated(self, line):
+    def evaluated(self, line):
         r = line["round"]
         if r < 0:
             self._print(f"before training  {self._metric_text(line)}")

@@ -13,6 +13,7 @@ from modfl.testing.codec_checks import check_codec, check_codec_plugin
 from modfl.testing.cost_checks import check_cost_matches_ledger
 from modfl.testing.driver import PhaseRecord, StrategyDriver
 from modfl.testing.harness import build_federation, context_for_model, context_from_state
+from modfl.testing.observer_checks import check_observer, check_observer_plugin
 from modfl.testing.model_checks import check_frozen_modules_unchanged, check_model, first_batch
 from modfl.testing.partition_checks import check_partition
 from modfl.testing.spec_checks import check_spec
@@ -26,6 +27,6 @@ __all__ = [
     "check_partition", "check_model", "check_frozen_modules_unchanged", "check_task", "check_task_reproducible",
     "check_spec", "check_strategy", "check_state_roundtrip", "check_cost_matches_ledger",
     "check_model_plugin", "check_strategy_plugin", "check_codec", "check_codec_plugin",
-    "check_aggregator", "check_aggregator_plugin",
+    "check_aggregator", "check_aggregator_plugin", "check_observer", "check_observer_plugin",
     "build_federation", "context_for_model", "context_from_state", "default_model", "first_batch",
 ]

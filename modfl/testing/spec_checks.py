@@ -5,11 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 from modfl.core.params import Param
-from modfl.core.plugins import AggregatorSpec, CodecSpec, ModelSpec, StrategySpec, TaskSpec, TransportSpec
+from modfl.core.plugins import (AggregatorSpec, CodecSpec, ModelSpec, ObserverSpec, StrategySpec, TaskSpec,
+                                TransportSpec)
 from modfl.errors import UserError
 from modfl.testing.violation import Findings
 
-_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec, CodecSpec, AggregatorSpec)
+_SPECS = (StrategySpec, ModelSpec, TaskSpec, TransportSpec, CodecSpec, AggregatorSpec, ObserverSpec)
 
 
 def check_spec(spec: Any) -> None:

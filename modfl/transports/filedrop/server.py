@@ -24,6 +24,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 import torch
 
 from modfl.core.codec import CodecError, layout_bytes
+from modfl.core.observer import RunPaused
 from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
 from modfl.transports.filedrop.atomic import atomic_write, fsync_dir
@@ -52,7 +53,7 @@ def limits_for(layout: Mapping[str, tuple]) -> Limits:
                   max_file_bytes=layout_bytes(layout) + header + 8)
 
 
-class DropPending(Exception):
+class DropPending(RunPaused):
     """`--once`: the phase is waiting for updates; the step is over (run the server again later)."""
 
     def __init__(self, round: int, phase: int | None, waiting: Sequence[str]):

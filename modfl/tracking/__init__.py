@@ -1,0 +1,1 @@
+"""Experiment tracking: observers that stream a run's scalars to TensorBoard and MLflow (docs/tracking.md)."""
