@@ -62,7 +62,11 @@ def plugin_params(strategy: str, model: str, transport: str | None = None) -> di
     sspec = plugins.load("strategies", strategy)
     tspec = plugins.load("tasks", mspec.task)
     trspec = plugins.load("transports", transport or RUN_PARAM["transport"].default)
-    return {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params}
+    # every installed logger's options (each is a flag only when --log names its logger)
+    logs = tuple(p for n in plugins.names("observers") if n not in BUILTIN_OBSERVERS
+                 for p in plugins.load("observers", n).params)
+    return {"strategy": sspec.params, "model": mspec.params, "task": tspec.params, "transport": trspec.params,
+            "log": logs}
 
 
 # -- configuration ---------------------------------------------------------------------------------------------------

@@ -285,3 +285,26 @@ def test_a_visuomotor_run_logs_its_own_metric_names(tmp_path):
     assert any(k.endswith("/success") for k in evals), evals
     assert any(k.startswith("by_comm/") and k.endswith("/success") for k in tb)
     assert not any("AP" in k for k in tb)
+
+
+def test_logging_is_not_identity_and_a_suite_passes_its_loggers_on(tmp_path):
+    from modfl.core.rundir import config_hash
+    from modfl.experiments.runner import RunStatus, config_differences, train_command
+    from modfl.experiments.suite import load_suite
+    from modfl.session import identity, resolve_config
+    plain = resolve_config({}, {}, None, data=_cfg(tmp_path))
+    logged = resolve_config({}, {"mlflow_uri": "sqlite:///x.db"}, None, data=_cfg(tmp_path, ["mlflow"]))
+    assert logged["log"]["mlflow_uri"] == "sqlite:///x.db" and logged["run"]["log"] == ["mlflow"]
+    assert config_hash(identity(plain)) == config_hash(identity(logged))
+    suite = tmp_path / "s.toml"
+    suite.write_text('name = "s"\nseeds = [0]\nmethods = ["t1", "a2"]\n[run]\nlog = ["tensorboard", "mlflow"]\n'
+                     '[model]\nname = "toy"\n')
+    runs = load_suite(suite).plan(tmp_path / "out")
+    a2 = next(r for r in runs if r.method == "a2")
+    assert a2.config["log"] == {"suite": "s", "method": "a2",
+                                "mlflow_uri": f"sqlite:///{(tmp_path / 'out').resolve() / 'mlflow.db'}"}
+    stored = {k: dict(v) for k, v in a2.config.items() if k != "log"}
+    assert config_differences(a2.config, stored) == {}, "a run made before the suite logged is not a mismatch"
+    cmd = train_command(RunStatus(a2, "resume"))
+    i = cmd.index("--log")
+    assert cmd[i + 1] == "tensorboard,mlflow" and "--mlflow-uri" in cmd and cmd[cmd.index("--method") + 1] == "a2"

@@ -38,7 +38,7 @@ RUN_PARAMS: tuple[Param, ...] = (
     Param("threads", int, 0, "CPU threads for training and evaluation (0: auto, the cores free when the run starts)",
           min=0, max=1024),
     Param("log", list, (), "experiment loggers, comma-separated: tensorboard, mlflow, or an installed observer plugin "
-          "(docs/tracking.md); their options (--tensorboard-dir, --mlflow-uri, ...) go in [log]"),
+          "(docs/tracking.md); their options (--tensorboard-dir, --mlflow-uri, ...) go in the config's log table"),
 )
 RUN_PARAM = {p.name: p for p in RUN_PARAMS}
 
