@@ -93,9 +93,10 @@ def test_observers_hear_every_event_in_order_and_the_history_replays_as_live(tmp
         def open(self, run):
             return set()
 
-        def write(self, step, values):
-            for k, v in values.items():
-                self.writes[(k, step)] = v
+        def write(self, batch):
+            for step, values in batch.items():
+                for k, v in values.items():
+                    self.writes[(k, step)] = v
     live = Live()
     summary = train(_cfg(tmp_path), observers=[rec, live])
     ev = rec.events

@@ -13,11 +13,16 @@ from modfl.tracking import scalars as S
 
 
 class ScalarLogger(Observer):
-    """Subclasses implement `open(run) -> set of (name, step) already stored`, `write(step, values)`, `flush()`,
-    and may extend `run_end`, `run_aborted`, `close`."""
+    """Subclasses implement `open(run) -> set of (name, step) already stored` and `write(batch)` (`{step: {name:
+    value}}`, one call per flush), and may extend `run_end`, `run_aborted`, `close`.
+
+    Points are buffered and written once per round, when its checkpoint is on disk (or at round end for a run without
+    a run directory), and at the run's end or abort: one store transaction per round, not one per event, is what keeps
+    MLflow's SQLite store within the overhead target (docs/BENCHMARKS.md, "Tracking")."""
 
     def __init__(self) -> None:
         self.seen: set[tuple[str, int]] = set()
+        self.pending: dict[int, dict[str, float]] = {}
         self.modules: tuple[str, ...] = ()
         self.metric = ""
         self.run: RunStart | None = None
@@ -26,10 +31,14 @@ class ScalarLogger(Observer):
     def open(self, run: RunStart) -> set[tuple[str, int]]:
         raise NotImplementedError
 
-    def write(self, step: int, values: Mapping[str, float]) -> None:
+    def write(self, batch: Mapping[int, Mapping[str, float]]) -> None:
         raise NotImplementedError
 
-    def flush(self) -> None: ...
+    def flush(self) -> None:
+        """Write what is buffered."""
+        if self.pending:
+            batch, self.pending = self.pending, {}
+            self.write(batch)
 
     def first_eval(self, line: dict) -> None:
         """Called once, with the first evaluation line this process logs or replays (TensorBoard's hparams)."""
@@ -53,18 +62,22 @@ class ScalarLogger(Observer):
 
     def round_end(self, round: int, totals: dict) -> None:
         self._emit(S.step_of(round), S.round_scalars(totals))
+        if self.run is not None and self.run.run_dir is None:
+            self.flush()            # no checkpoint events to wait for
 
     def evaluated(self, line: dict) -> None:
         self._note_eval(line)
         self._emit(S.step_of(line["round"]), S.eval_scalars(line))
         self._emit(S.comm_step(line.get("bytes_cum", 0)), S.comm_scalars(line, self.metric))
-        self.flush()
 
     def checkpoint(self, round: int, path: Path) -> None:
         self.flush()
 
     def run_end(self, end: RunEnd) -> None:
         self.flush()
+
+    def run_aborted(self, error: BaseException) -> None:
+        self.flush()                # what was logged is right up to here; a resume completes it
 
     # -- the rule -----------------------------------------------------------------------------------------------------------
     def _note_eval(self, line: dict) -> None:
@@ -75,7 +88,7 @@ class ScalarLogger(Observer):
     def _emit(self, step: int, values: Mapping[str, float]) -> None:
         new = {k: v for k, v in values.items() if (k, step) not in self.seen}
         if new:
-            self.write(step, new)
+            self.pending.setdefault(step, {}).update(new)
             self.seen.update((k, step) for k in new)
 
 

@@ -147,14 +147,15 @@ class MLflowLogger(ScalarLogger):
         keys = self.client.get_run(self.run_id).data.metrics
         return {(k, m.step) for k in keys for m in self.client.get_metric_history(self.run_id, k)}
 
-    def write(self, step: int, values: Mapping[str, float]) -> None:
+    def write(self, batch: Mapping[int, Mapping[str, float]]) -> None:
         from mlflow.entities import Metric
         now = int(time.time() * 1000)
-        metrics = [Metric(k, float(v), now, int(step)) for k, v in values.items()]
+        metrics = [Metric(k, float(v), now, int(step)) for step, values in batch.items() for k, v in values.items()]
         for i in range(0, len(metrics), BATCH):
             self.client.log_batch(self.run_id, metrics=metrics[i:i + BATCH])
 
     def run_end(self, end: RunEnd) -> None:
+        self.flush()
         if end.run_dir is not None:
             rd = Path(end.run_dir)
             for name in ("summary.json", "config.toml"):
@@ -166,12 +167,18 @@ class MLflowLogger(ScalarLogger):
         self.run_id = ""
 
     def run_aborted(self, error: BaseException) -> None:
+        self.flush()
         if isinstance(error, RunPaused):
             return          # a drop server's --once step: the next step continues this MLflow run
         if self.client is not None and self.run_id:
             self.client.set_terminated(self.run_id, status="KILLED" if isinstance(error, KeyboardInterrupt)
                                        else "FAILED")
             self.run_id = ""
+
+
+    def close(self) -> None:
+        if self.client is not None and self.run_id:
+            self.flush()
 
 
 PLUGIN = ObserverSpec(

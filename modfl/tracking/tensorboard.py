@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping
 
-from modfl.core.observer import RunEnd, RunStart
+from modfl.core.observer import RunStart
 from modfl.core.params import Param
 from modfl.core.plugins import ObserverSpec
 from modfl.errors import UserError
@@ -68,9 +68,11 @@ class TensorBoardLogger(ScalarLogger):
         self.writer = SummaryWriter(log_dir=str(logdir))
         return {(name, step) for name, pts in existing.items() for step, _ in pts}
 
-    def write(self, step: int, values: Mapping[str, float]) -> None:
-        for name, v in values.items():
-            self.writer.add_scalar(name, v, global_step=step)
+    def write(self, batch: Mapping[int, Mapping[str, float]]) -> None:
+        for step, values in batch.items():
+            for name, v in values.items():
+                self.writer.add_scalar(name, v, global_step=step)
+        self.writer.flush()
 
     def first_eval(self, line: dict) -> None:
         if self._hparams or self.run is None:
@@ -85,18 +87,9 @@ class TensorBoardLogger(ScalarLogger):
             fw.add_summary(summary)
         self._hparams = True
 
-    def flush(self) -> None:
-        if self.writer is not None:
-            self.writer.flush()
-
-    def run_end(self, end: RunEnd) -> None:
-        self.flush()
-
-    def run_aborted(self, error: BaseException) -> None:
-        self.flush()
-
     def close(self) -> None:
         if self.writer is not None:
+            self.flush()
             self.writer.close()
             self.writer = None
 
