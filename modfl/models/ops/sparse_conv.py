@@ -12,8 +12,8 @@ Semantics (all in level-local units):
 - transposed stride-2, K = 2: out[c] = in[floor(c/2)] @ W[c - 2 floor(c/2)], written onto the finer level the coarse
   level was built from (ME reuses the encoder's coordinates the same way).
 
-Each conv is gathers, one matmul per kernel offset and index_adds, so autograd gives the gradients and the same
-code runs on CPU and CUDA.
+Each conv is gathers, one matmul per kernel offset and index_adds, so the same code runs on CPU and CUDA; the
+submanifold conv's backward is written out (`_SubmanifoldConv`) rather than left to autograd (issue 25).
 """
 
 from __future__ import annotations
@@ -55,6 +55,44 @@ def _grouped_matmul(rows: torch.Tensor, counts: list[int], kernels: list[torch.T
     return torch.cat([p @ w for p, w in zip(pieces, kernels)], dim=0)
 
 
+class _SubmanifoldConv(torch.autograd.Function):
+    """Forward: the per-offset gather-matmul-index_add loop. Backward written out, not left to autograd.
+
+    Autograd's backward of that loop allocates a zero (N, C_in) buffer per offset for index_select's gradient and
+    a zero (K^3, C_in, C_out) one per offset for the kernel slice, then sums them: about a quarter of the step. Here
+    each offset adds its products straight into one gradient, in the order autograd accumulates them (the offsets in
+    reverse, the centre last), and nothing of the forward's gathers is kept for backward.
+    """
+
+    @staticmethod
+    def forward(ctx, f, kernel, km):
+        ctx.km = km
+        ctx.save_for_backward(f, kernel)
+        out = f @ kernel[km.center]
+        for k, oi, ii in zip(km.offsets_used, km.out_split, km.in_split):
+            out.index_add_(0, oi, f.index_select(0, ii) @ kernel[k])
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        f, kernel = ctx.saved_tensors
+        km = ctx.km
+        need_f, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_f = torch.zeros_like(f) if need_f else None
+        grad_w = torch.zeros_like(kernel) if need_w else None
+        for k, oi, ii in reversed(list(zip(km.offsets_used, km.out_split, km.in_split))):
+            g = grad_out.index_select(0, oi)
+            if need_f:
+                grad_f.index_add_(0, ii, g @ kernel[k].t())
+            if need_w:
+                torch.mm(f.index_select(0, ii).t(), g, out=grad_w[k])
+        if need_f:
+            grad_f += grad_out @ kernel[km.center].t()
+        if need_w:
+            torch.mm(f.t(), grad_out, out=grad_w[km.center])
+        return grad_f, grad_w, None
+
+
 class SparseConv3d(nn.Module):
     """Submanifold (stride 1) sparse convolution, kernel size 1, 3 or 5."""
 
@@ -74,11 +112,7 @@ class SparseConv3d(nn.Module):
             out = f @ self.kernel
         else:
             km = x.level.kernel_map(self.kernel_size)
-            out = f @ self.kernel[km.center]
-            # one small gather-matmul-scatter per offset keeps the products cache-sized; measured faster (and
-            # lighter) than gathering all pairs at once and concatenating the products
-            for k, oi, ii in zip(km.offsets_used, km.out_split, km.in_split):
-                out.index_add_(0, oi, f.index_select(0, ii) @ self.kernel[k])
+            out = _SubmanifoldConv.apply(f, self.kernel, km)
         if self.bias is not None:
             out = out + self.bias
         return x.replace(out)

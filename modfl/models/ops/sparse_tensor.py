@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .quantize import unique_rows
+
 # A dense int32 lookup grid is ~10x faster than sorted keys + searchsorted; above this many cells it costs too much
 # memory (4 bytes per cell), so the sorted-key path takes over. Tests lower it to exercise both paths.
 DENSE_GRID_MAX_CELLS = 1 << 24
@@ -169,7 +171,7 @@ class SparseLevel:
         c = self.coords
         parent_xyz = torch.div(c[:, 1:], 2, rounding_mode="floor")
         parent_coords = torch.cat([c[:, :1], parent_xyz], dim=1)
-        uniq, parent = torch.unique(parent_coords, dim=0, return_inverse=True)
+        uniq, parent = unique_rows(parent_coords)
         rel = c[:, 1:] - 2 * parent_xyz
         k = rel[:, 0] + 2 * rel[:, 1] + 4 * rel[:, 2]
         order = torch.argsort(k, stable=True)
