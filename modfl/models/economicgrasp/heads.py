@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from modfl.models.ops import cylinder_query
+from modfl.models.ops import PointwiseConv1d, PointwiseConv2d, cylinder_query
 
 
 class GraspableNet(nn.Module):
@@ -20,7 +20,7 @@ class GraspableNet(nn.Module):
 
     def __init__(self, feat_dim: int):
         super().__init__()
-        self.conv_graspable = nn.Conv1d(feat_dim, 3, 1)
+        self.conv_graspable = PointwiseConv1d(feat_dim, 3)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.conv_graspable(features)
@@ -32,8 +32,8 @@ class ViewNet(nn.Module):
 
     def __init__(self, feat_dim: int, num_view: int):
         super().__init__()
-        self.conv1 = nn.Conv1d(feat_dim, feat_dim, 1)
-        self.conv2 = nn.Conv1d(feat_dim, num_view, 1)
+        self.conv1 = PointwiseConv1d(feat_dim, feat_dim)
+        self.conv2 = PointwiseConv1d(feat_dim, num_view)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         res = F.relu(self.conv1(features))
@@ -70,7 +70,7 @@ class _BN(nn.Module):
 class _ConvBNReLU2d(nn.Module):
     def __init__(self, cin: int, cout: int):
         super().__init__()
-        self.conv = nn.Conv2d(cin, cout, 1, bias=False)
+        self.conv = PointwiseConv2d(cin, cout, bias=False)
         self.bn = _BN(cout)
 
     def forward(self, x):
@@ -131,6 +131,21 @@ class CylinderGrouping(nn.Module):
         self.local_interaction_module = AttentionModule(crop_dim + 3)
         self.mlps2 = SharedMLP([crop_dim + 3, crop_dim, crop_dim])
 
+    def first_layer(self, rel: torch.Tensor, seed_features: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+        """`mlps.layer0` on the grouped tokens [rel xyz (3), the grouped seed's features (C)], (B, crop, M, ns).
+
+        Every token's C features are a copy of one seed's, so the 1x1 conv's feature part is applied to the M seeds
+        and its products gathered, not applied to the M * ns tokens: the same sums split in two (xyz part + feature
+        part), 1/ns of the largest GEMM of a `paper` step (issue 25).
+        """
+        b, _, m, ns = rel.shape
+        layer = self.mlps.layer0
+        w = layer.conv.weight.view(layer.conv.out_channels, -1)
+        per_seed = torch.matmul(w[:, 3:], seed_features)  # (B, crop, M)
+        grouped = torch.gather(per_seed, 2, flat.unsqueeze(1).expand(-1, per_seed.shape[1], -1))
+        x = grouped.view(b, -1, m, ns) + torch.matmul(w[:, :3], rel.reshape(b, 3, m * ns)).view(b, -1, m, ns)
+        return F.relu(layer.bn(x))
+
     def forward(self, seed_xyz: torch.Tensor, seed_features: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
         """seed_xyz (B, M, 3), seed_features (B, C, M), rot (B, M, 3, 3) -> (B, crop_dim, M)."""
         b, m, _ = seed_xyz.shape
@@ -140,10 +155,9 @@ class CylinderGrouping(nn.Module):
         grouped_xyz = torch.gather(seed_xyz, 1, flat.unsqueeze(-1).expand(-1, -1, 3)).view(b, m, ns, 3)
         rel = (grouped_xyz - seed_xyz.unsqueeze(2)) / self.radius
         rel = torch.einsum("bmsj,bmjk->bmsk", rel, rot)  # into the grasp frame: R^T (p - c)
-        c = seed_features.shape[1]
-        grouped_feat = torch.gather(seed_features, 2, flat.unsqueeze(1).expand(-1, c, -1)).view(b, c, m, ns)
-        x = torch.cat([rel.permute(0, 3, 1, 2), grouped_feat], dim=1)  # xyz first (pointnet2 use_xyz)
-        x = self.mlps(x)
+        x = self.first_layer(rel.permute(0, 3, 1, 2), seed_features, flat)
+        for layer in list(self.mlps.children())[1:]:
+            x = layer(x)
         coords = seed_xyz.transpose(1, 2).unsqueeze(-1).expand(-1, -1, -1, ns)
         x = torch.cat([x, coords], dim=1)  # (B, crop+3, M, ns), features first then absolute xyz
         d = x.shape[1]
@@ -161,15 +175,15 @@ class GraspHead(nn.Module):
                  num_score_bins: int = 6):
         super().__init__()
         self.head_dim = head_dim
-        self.conv_angle_feature = nn.Conv1d(in_dim, head_dim, 1)
-        self.conv_depth_feature = nn.Conv1d(in_dim, head_dim, 1)
-        self.conv_width_feature = nn.Conv1d(in_dim, head_dim, 1)
-        self.conv_score_feature = nn.Conv1d(in_dim, head_dim, 1)
+        self.conv_angle_feature = PointwiseConv1d(in_dim, head_dim)
+        self.conv_depth_feature = PointwiseConv1d(in_dim, head_dim)
+        self.conv_width_feature = PointwiseConv1d(in_dim, head_dim)
+        self.conv_score_feature = PointwiseConv1d(in_dim, head_dim)
         self.global_interaction_module = AttentionModule(head_dim)
-        self.conv_angle = nn.Conv1d(head_dim, num_angle + 1, 1)  # last class: "no label"
-        self.conv_depth = nn.Conv1d(head_dim, num_depth + 1, 1)
-        self.conv_width = nn.Conv1d(head_dim, 1, 1)
-        self.conv_score = nn.Conv1d(head_dim, num_score_bins, 1)
+        self.conv_angle = PointwiseConv1d(head_dim, num_angle + 1)  # last class: "no label"
+        self.conv_depth = PointwiseConv1d(head_dim, num_depth + 1)
+        self.conv_width = PointwiseConv1d(head_dim, 1)
+        self.conv_score = PointwiseConv1d(head_dim, num_score_bins)
 
     def forward(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         b, _, m = features.shape

@@ -115,10 +115,9 @@ class EconomicGrasp(nn.Module):
         coords, inverse = sparse_quantize(voxel_coordinates(xyz, self.voxel_size))
         level = SparseLevel(coords)
         feats = self.backbone(SparseTensor(torch.ones((len(level), 3), device=device, dtype=dtype), level)).F
-        point_feats = feats[inverse].view(b, n, -1).transpose(1, 2)  # (B, C, N)
 
         # 2. objectness / graspness and the predicted graspable mask (used for training too, as upstream)
-        objectness, graspness = self.graspable(point_feats)
+        objectness, graspness = self._point_scores(feats, inverse, b, n)
         out["objectness_score"], out["graspness_score"] = objectness, graspness
         mask = (objectness.argmax(dim=1) == 1) & (graspness > self.graspness_threshold)
         out["graspable_count"] = mask.sum(dim=1)
@@ -128,7 +127,7 @@ class EconomicGrasp(nn.Module):
         # 3. FPS over the graspable points of each scene, in original point order (= upstream's masked subset order)
         idx = self._sample_seeds(xyz, mask)
         seed_xyz = torch.gather(xyz, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
-        seed_feats = torch.gather(point_feats, 2, idx.unsqueeze(1).expand(-1, point_feats.shape[1], -1))
+        seed_feats = self._seed_features(feats, inverse, idx)
         out["xyz_graspable"] = seed_xyz
 
         # 4. views
@@ -152,6 +151,21 @@ class EconomicGrasp(nn.Module):
         group = self.cy_group(seed_xyz, seed_feats, rot)
         out.update(self.grasp_head(group))
         return out
+
+    # A point's features are its voxel's, so the 1x1 graspable head runs on the voxels and its scores, like the
+    # seeds' features, are gathered to the points: the same values as upstream's per-point head without the (B, C, N)
+    # point-feature copy, whose backward (a scatter of N x C rows) was a fifth of a `paper` train step (issue 25).
+    def _point_scores(self, feats: torch.Tensor, inverse: torch.Tensor, b: int, n: int):
+        """Voxel features (V, C) -> objectness (B, 2, N) and graspness (B, N) per point."""
+        vox_obj, vox_grasp = self.graspable(feats.t().unsqueeze(0))  # (1, 2, V), (1, V)
+        objectness = vox_obj[0].index_select(1, inverse).view(2, b, n).transpose(0, 1)
+        return objectness, vox_grasp[0].index_select(0, inverse).view(b, n)
+
+    def _seed_features(self, feats: torch.Tensor, inverse: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Voxel features (V, C) and seed point indices (B, M) -> seed features (B, C, M)."""
+        b, m = idx.shape
+        seed_vox = inverse.view(b, -1).gather(1, idx)  # each seed's voxel row
+        return feats.index_select(0, seed_vox.reshape(-1)).view(b, m, -1).transpose(1, 2)
 
     def _sample_seeds(self, xyz: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """FPS indices (B, M) into the full cloud, restricted to `mask` and starting at its first point."""
