@@ -2,6 +2,7 @@
 inference forward per preset, and `GraspPredictor.predict` per frame.
 
     OMP_NUM_THREADS=T .venv/bin/python bench/bench_kernels.py --threads T [--presets tiny,paper] [--repeats 5]
+        [--device cuda] [--md table.md]
 
 "old" swaps the pre-issue-25 kernels back in (`bench/kernel_switch.py`, `modfl/models/ops/reference.py`); old and
 new alternate call by call on the same model and batch, and each figure is the best of --repeats, so a load change
@@ -28,6 +29,12 @@ from modfl.models.economicgrasp.synthetic import synthetic_sample  # noqa: E402
 import kernel_switch  # noqa: E402
 
 TABLE = (0.3, 0.25)
+DEVICE = torch.device("cpu")
+
+
+def _sync() -> None:
+    if DEVICE.type == "cuda":
+        torch.cuda.synchronize()
 
 
 def best_pair(fn, repeats: int) -> tuple[float, float]:
@@ -36,8 +43,10 @@ def best_pair(fn, repeats: int) -> tuple[float, float]:
     for i in range(repeats + 1):
         for which in ("old", "new"):
             (kernel_switch.use_old if which == "old" else kernel_switch.use_new)()
+            _sync()
             t = time.perf_counter()
             fn()
+            _sync()
             if i:
                 times[which].append(time.perf_counter() - t)
     kernel_switch.use_new()
@@ -46,7 +55,7 @@ def best_pair(fn, repeats: int) -> tuple[float, float]:
 
 def model_rows(preset: str, repeats: int) -> list[tuple[str, float, float]]:
     torch.manual_seed(0)
-    model = build_model(preset)
+    model = build_model(preset).to(DEVICE)
     batch = collate([synthetic_sample(model.num_points, seed=0, table_half_extent=TABLE)])
 
     def step():
@@ -82,7 +91,7 @@ def predictor_row(preset: str, repeats: int) -> tuple[str, float, float]:
     from modfl.grasp import GraspPredictor, Observation
 
     torch.manual_seed(0)
-    model = build_model(preset, num_points=20000)
+    model = build_model(preset, num_points=20000).to(DEVICE)
     predictor = GraspPredictor(model, num_points=20000)
     depth, K, mask = synthetic_depth()
 
@@ -97,15 +106,22 @@ def main() -> None:
     ap.add_argument("--presets", default="tiny,paper")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--md", help="also write the table to this Markdown file")
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = torch.device(args.device)
     torch.set_num_threads(args.threads)
     rows = []
     for preset in args.presets.split(","):
         rows += model_rows(preset, args.repeats)
         rows.append(predictor_row(preset, args.repeats))
-    print(f"\n| {args.threads} threads, best of {args.repeats} | old (s) | new (s) | new / old |\n|---|---|---|---|")
-    for name, old, new in rows:
-        print(f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |")
+    lines = [f"| {args.device}, {args.threads} threads, best of {args.repeats} | old (s) | new (s) | new / old |",
+             "|---|---|---|---|"] + [f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |" for name, old, new in rows]
+    print("\n" + "\n".join(lines))
+    if args.md:
+        with open(args.md, "a") as f:
+            f.write("\n".join(lines) + "\n\n")
 
 
 if __name__ == "__main__":
