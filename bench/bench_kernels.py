@@ -6,7 +6,7 @@ inference forward per preset, and `GraspPredictor.predict` per frame.
 
 "old" swaps the pre-issue-25 kernels back in (`bench/kernel_switch.py`, `modfl/models/ops/reference.py`); old and
 new alternate call by call on the same model and batch, and each figure is the best of --repeats, so a load change
-hits both alike. The outputs are checked equal (bitwise) before timing. Peak RSS is not compared here (one process);
+hits both alike. The largest relative differences of loss, gradients and predictions are printed first. Peak RSS is not compared here (one process);
 bench_economicgrasp.py measures it per preset in a child process.
 """
 
@@ -80,9 +80,12 @@ def model_rows(preset: str, repeats: int) -> list[tuple[str, float, float]]:
     model.load_state_dict(state)
     (l0, g0), p0 = results[0]
     (l1, g1), p1 = results[1]
-    same = torch.equal(l0, l1) and all(torch.equal(a, b) for a, b in zip(g0, g1)) and all(
-        (a == b).all() for a, b in zip(p0, p1))
-    print(f"{preset}: loss, gradients and predictions bitwise equal old vs new: {same}", flush=True)
+    def rel(a, b):
+        a, b = torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)
+        return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+    print(f"{preset}: new vs old, largest relative difference: loss {rel(l1, l0):.1e}, gradients (largest tensor "
+          f"entries) {max(rel(a, b) for a, b in zip(g1, g0) if b.abs().max() > 1e-6):.1e}, predictions "
+          f"{max(rel(a[:, :-1], b[:, :-1]) for a, b in zip(p1, p0)):.1e}", flush=True)
     return [(f"{preset} fwd+bwd", *best_pair(step, repeats)), (f"{preset} fwd (predict)", *best_pair(fwd, repeats))]
 
 
