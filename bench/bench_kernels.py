@@ -119,6 +119,7 @@ def main() -> None:
     for preset in args.presets.split(","):
         rows += model_rows(preset, args.repeats)
         rows.append(predictor_row(preset, args.repeats))
+        print(rows[-3:], flush=True)
     lines = [f"| {args.device}, {args.threads} threads, best of {args.repeats} | old (s) | new (s) | new / old |",
              "|---|---|---|---|"] + [f"| {name} | {old:.3f} | {new:.3f} | {new / old:.2f} |" for name, old, new in rows]
     print("\n" + "\n".join(lines))

@@ -4,7 +4,7 @@ torch's CPU build runs a 1x1 Conv1d/Conv2d through its generic `_slow_conv2d` ke
 an EconomicGrasp `paper` train step they took a quarter of the time (issue 25). A 1x1 convolution is the product
 W (C_out, C_in) @ x over the channel axis, so the same parameters give the same values (to float rounding: the
 products are summed in another order) from one GEMM per sample, and autograd's matmul backward. Checkpoints load
-unchanged (they are still `weight` (C_out, C_in, 1[, 1]) and `bias`).
+unchanged (they are still `weight` (C_out, C_in, 1[, 1]) and `bias`). A channels-last input stays channels-last.
 """
 
 from __future__ import annotations
@@ -15,6 +15,14 @@ from torch import nn
 
 def _pointwise(weight: torch.Tensor, bias: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
     b, c = x.shape[:2]
+    last = x.movedim(1, -1)
+    if not x.is_contiguous() and last.is_contiguous():
+        # channels-last input (a permuted token tensor): multiply in that layout and hand back a channels-last view,
+        # instead of a transposing copy (BatchNorm and ReLU keep the layout, so a chain of layers never transposes)
+        out = torch.matmul(last, weight.reshape(weight.shape[0], c).t())
+        if bias is not None:
+            out = out + bias
+        return out.movedim(-1, 1)
     flat = x.reshape(b, c, -1)
     out = torch.matmul(weight.reshape(weight.shape[0], c), flat)
     if bias is not None:
