@@ -20,20 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from modfl.core.closing import CLOSING_PARAMS
 from modfl.core.params import Param
 from modfl.core.plugins import REMOTE, SPAWNS, TransportSpec
 from modfl.errors import ConfigError, UserError
 from modfl.transports.filedrop.enrolment import ServerState, enroll, init_server_state, load_server_state
 from modfl.transports.filedrop.layout import DropLayout
 from modfl.transports.filedrop.server import FileDropTransport, publish_config
-
-# the phase-closing options both transports share (declared once; `modfl drop serve`'s flags set them)
-CLOSING_PARAMS = (
-    Param("deadline_s", float, 0.0, "close a phase this many seconds after its work was published, if a quorum "
-          "answered (0: wait for everyone)", min=0.0),
-    Param("quorum", int, 0, "updates needed to close a phase at its deadline (0: 1)", min=0),
-)
-
 
 def client_name(i: int) -> str:
     return f"c{i:03d}"

@@ -23,6 +23,7 @@ from typing import Callable, Iterator, Mapping, Sequence
 
 import torch
 
+from modfl.core.closing import Closing, Closures
 from modfl.core.codec import CodecError, layout_bytes
 from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
@@ -116,7 +117,9 @@ class FileDropTransport(Transport):
                  log: Callable[[str], None] | None = None, quarantine: QuarantineLimits | None = None):
         self.layout, self.st, self.names = layout, state, list(clients)
         self.template = template
-        self.deadline_s, self.quorum, self.poll_s, self.once = deadline_s, quorum, poll_s, once
+        self.closing, self.poll_s, self.once = Closing(deadline_s, quorum), poll_s, once
+        # recorded in the server's state directory, never in the drop
+        self.closures = Closures(state.state_dir / "closures", lambda c: self.names[c], atomic_write)
         self.spawn, self.log = spawn, log or (lambda msg: None)
         self._phase: tuple[int, int, str, str, tuple[int, ...]] | None = None
         self._absent: tuple[int, ...] = ()
@@ -143,9 +146,6 @@ class FileDropTransport(Transport):
                                 "to another run (use an empty drop per federation)")
             return
         publish(path, data)
-
-    def _closure_path(self, r: int, p: int) -> Path:
-        return self.st.state_dir / "closures" / f"r{r:04d}-p{p}.json"
 
     # -- accepted files, kept until their round is checkpointed -------------------------------------------------------------
     @property
@@ -297,14 +297,12 @@ class FileDropTransport(Transport):
         wd = digest(data)
         self._phase = (r, p, work.phase_name, wd, tuple(work.clients))
         self._absent = ()
-        closure = self._closure_path(r, p)
         wanted = list(work.clients)
-        if closure.exists():
+        closed = self.closures.participants(r, p, wanted)
+        if closed is not None:
             # a replay of a phase closed at its deadline: the same participants, and the same absentees reported to
             # the loop (it refuses a phase that lacks a reply the transport did not give up on)
-            got = set(json.loads(closure.read_text())["participants"])
-            self._absent = tuple(c for c in wanted if self.names[c] not in got)
-            wanted = [c for c in wanted if self.names[c] in got]
+            wanted, self._absent = closed
         spec, limits = self._update_spec(work)
         pending = set(wanted)
         if self.spawn is not None:
@@ -321,17 +319,14 @@ class FileDropTransport(Transport):
             self._sweep(r, p)
             if not pending:
                 return
-            if closure.exists():
-                raise UserError(f"{closure}: records participants whose updates are gone from the drop; "
+            if closed is not None:
+                raise UserError(f"{self.closures.path(r, p)}: records participants whose updates are gone from the drop; "
                                 "restore them or start a new federation")
             waited = time.time() - published
             arrived = len(wanted) - len(pending)
-            if (self.deadline_s is not None and waited >= self.deadline_s
-                    and arrived >= (self.quorum or 1)):
-                got = [self.names[c] for c in wanted if c not in pending]
-                closure.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write(closure, json.dumps({"round": r, "phase": p, "participants": got,
-                                                  "absent": [self.names[c] for c in sorted(pending)]}).encode())
+            if self.closing.due(waited, arrived):
+                got = [c for c in wanted if c not in pending]
+                self.closures.record(r, p, got, sorted(pending))
                 self.log(f"round {r} phase {p}: deadline reached, closing with {len(got)} of {len(wanted)} "
                          f"(absent: {', '.join(self.names[c] for c in sorted(pending))})")
                 self._absent = tuple(sorted(pending))
