@@ -2,7 +2,10 @@
 
 Each node has its own `Context` (as Flower keeps one per node), replies come back in reverse id order (so the loop's
 reordering is exercised), and every record crosses a real `.npy` byte round trip in `wire`, so the adapter is tested
-without Ray. `serialize=True`: every message's content also goes through Flower's own wire form both ways (deflated
+without Ray. Nodes in `silent` get their messages but never answer (a node that is gone); those in `hold` answer only
+when `release(node)` is called (a late node: its replies come after its phase closed); `offline(node)` makes every
+message waiting for that node come back as Flower's "node unavailable" error, as a SuperLink does when a node's
+heartbeat stops, until `online(node)`. `serialize=True`: every message's content also goes through Flower's own wire form both ways (deflated
 to the object contents a SuperLink stores and forwards, inflated again), names and all.
 """
 
@@ -24,29 +27,70 @@ class FakeGrid:
                                                state=RecordDict(), run_config={})
                          for i in range(n)}
         self.sent = []
+        self.silent, self.hold, self.down = set(), set(), set()
+        self._held: dict[int, list] = {}        # node -> messages it will answer on release
+        self._replies: dict[str, object] = {}   # message id -> reply
+        self._count = 0
 
     def get_node_ids(self):
-        return list(self.contexts)
+        return [n for n in self.contexts if n not in self.down]
 
     def create_message(self, content, message_type, dst_node_id, group_id, ttl=None):
+        self._count += 1
         return SimpleNamespace(content=content, metadata=SimpleNamespace(dst_node_id=dst_node_id,
                                                                          message_type=message_type,
-                                                                         group_id=group_id))
+                                                                         group_id=group_id,
+                                                                         message_id=f"m{self._count}"))
 
-    def send_and_receive(self, messages, timeout=None):
+    def _answer(self, m):
+        node = m.metadata.dst_node_id
+        try:
+            content = handle(m.metadata.message_type, self._wire(m.content), self.contexts[node])
+            content, error = self._wire(content), None
+        except Exception as e:  # noqa: BLE001 - Flower turns a ClientApp's exception into an error reply
+            content, error = None, SimpleNamespace(code=1, reason=f"{type(e)}:<'{e}'>")
+        return self._reply(m, node, content, error)
+
+    @staticmethod
+    def _reply(m, src, content, error):
+        return SimpleNamespace(content=content, error=error, has_error=lambda e=error: e is not None,
+                               metadata=SimpleNamespace(src_node_id=src, reply_to_message_id=m.metadata.message_id))
+
+    def push_messages(self, messages):
         messages = list(messages)
         self.sent += messages
-        out = []
         for m in reversed(messages):
             node = m.metadata.dst_node_id
-            try:
-                content = handle(m.metadata.message_type, self._wire(m.content), self.contexts[node])
-                content, error = self._wire(content), None
-            except Exception as e:  # noqa: BLE001 - Flower turns a ClientApp's exception into an error reply
-                content, error = None, SimpleNamespace(code=1, reason=f"{type(e)}:<'{e}'>")
-            out.append(SimpleNamespace(content=content, error=error, has_error=lambda e=error: e is not None,
-                                       metadata=SimpleNamespace(src_node_id=node)))
-        return out
+            if node in self.silent:
+                continue
+            if node in self.hold or node in self.down:
+                self._held.setdefault(node, []).append(m)
+                continue
+            self._replies[m.metadata.message_id] = self._answer(m)
+        return [m.metadata.message_id for m in messages]
+
+    def pull_messages(self, message_ids):
+        return [self._replies.pop(i) for i in list(message_ids) if i in self._replies]
+
+    def send_and_receive(self, messages, timeout=None):
+        ids = self.push_messages(messages)
+        return self.pull_messages(ids)
+
+    def release(self, node):
+        """A held node answers its messages now (late, if their phase closed)."""
+        self.hold.discard(node)
+        for m in self._held.pop(node, []):
+            self._replies[m.metadata.message_id] = self._answer(m)
+
+    def offline(self, node):
+        """The node's heartbeat stops: what it was sent is lost (Flower's NODE_UNAVAILABLE error replies)."""
+        self.down.add(node)
+        for m in self._held.pop(node, []):
+            self._replies[m.metadata.message_id] = self._reply(
+                m, 0, None, SimpleNamespace(code=5, reason="Error: Node Unavailable"))
+
+    def online(self, node):
+        self.down.discard(node)
 
     def _wire(self, content: RecordDict) -> RecordDict:
         if not self.serialize:

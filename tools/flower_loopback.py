@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -121,6 +122,31 @@ def modfl_config(path: Path, clients: int, rounds: int, strategy: str, out: Path
     path.write_text(dump_toml(cfg))
 
 
+def run_statuses(flwr) -> list[dict]:
+    """`flwr ls`'s runs: id, status (`finished:completed`, `finished:failed`, ...) and its details."""
+    r = flwr("ls", "loopback", "--format", "json", check=False, timeout=120)
+    try:
+        data = json.loads(r.stdout)
+    except ValueError:
+        return [{"unparsed": r.stdout[-2000:]}]
+    return [{"run-id": x.get("run-id"), "status": x.get("status"), "details": x.get("status-details")}
+            for x in data.get("runs", [])]
+
+
+def kill_after_hello(procs: list, i: int, runs: Path, timeout: float = 600.0) -> None:
+    """SIGKILL SuperNode `i` (and its ClientApp processes) once the ServerApp greeted the nodes: the run directory's
+    message log has the hello replies."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        logs = list(runs.glob("*/flower_messages.csv"))
+        if logs and "query.hello" in logs[0].read_text():
+            p = procs[1 + i]            # procs[0] is the SuperLink, then the SuperNodes in order
+            os.killpg(p.pid, signal.SIGKILL)
+            print(f"[loopback] SIGKILLed SuperNode {i} (pid {p.pid})", flush=True)
+            return
+        time.sleep(0.5)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=None, help="keep everything here (default: a temp directory)")
@@ -131,6 +157,13 @@ def main() -> int:
     ap.add_argument("--preset", default="")
     ap.add_argument("--opt", action="append", default=[], help="a modfl train option, e.g. --opt=--scenes-per-client=1")
     ap.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
+    ap.add_argument("--run-config", action="append", default=[], metavar="KEY=VALUE",
+                    help="a run-config entry of the modfl App, e.g. deadline-s=20 quorum=2")
+    ap.add_argument("--kill-node", type=int, default=None, metavar="I",
+                    help="SIGKILL SuperNode I once the nodes were greeted (a robot that leaves and never returns)")
+    ap.add_argument("--check-too-few", action="store_true",
+                    help="first submit a run that needs one node more than there are: it must fail in one line "
+                         "with the run failed in flwr ls")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="modfl-flower-loopback-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -196,8 +229,25 @@ root-certificates = "{certs / 'ca.crt'}"
                                                      f'state-dir="{state}"'])
         cfg = work / "modfl.toml"
         modfl_config(cfg, args.clients, args.rounds, args.strategy, work / "runs", args.model, args.preset, args.opt)
+        too_few = None
+        if args.check_too_few:
+            short = work / "modfl-too-many.toml"
+            modfl_config(short, args.clients + 1, args.rounds, args.strategy, work / "runs-too-many", args.model,
+                         args.preset, args.opt)
+            r = flwr("run", str(APP), "loopback", "--run-config",
+                     f'config="{short}" out="{work / "runs-too-many"}" wait-nodes-s=5', "--stream", check=False,
+                     timeout=args.timeout)
+            (logs / "flwr-run-too-few.log").write_text(r.stdout + r.stderr)
+            too_few = {"log": r.stdout + r.stderr, "runs": run_statuses(flwr)}
+        killer = None
+        if args.kill_node is not None:
+            killer = threading.Thread(target=kill_after_hello, args=(procs, args.kill_node, work / "runs"),
+                                      daemon=True)
+            killer.start()
+        extra = " ".join(args.run_config)
         print(f"[loopback] flwr run ({args.clients} SuperNodes, {args.strategy}, {args.rounds} round(s))", flush=True)
-        r = flwr("run", str(APP), "loopback", "--run-config", f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300',
+        r = flwr("run", str(APP), "loopback", "--run-config",
+                 f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300 {extra}'.strip(),
                  "--stream", check=False, timeout=args.timeout)
         (logs / "flwr-run.log").write_text(r.stdout + r.stderr)
         summaries = sorted((work / "runs").glob("*/summary.json"))
@@ -210,7 +260,8 @@ root-certificates = "{certs / 'ca.crt'}"
               f"{s['bytes_total']} payload bytes, run directory {summaries[-1].parent}")
         registered = flwr("supernode", "list", "loopback", "--format", "json", check=False, timeout=60).stdout
         print(json.dumps({"run_dir": str(summaries[-1].parent), "wall_s": time.monotonic() - t0, "tls": tls,
-                          "summary": s, "supernodes": registered}), flush=True)
+                          "summary": s, "supernodes": registered, "too_few": too_few,
+                          "killed": args.kill_node, "runs": run_statuses(flwr)}), flush=True)
         return 0
     finally:
         for p in reversed(procs):

@@ -30,6 +30,7 @@ from flwr.clientapp import ClientApp  # noqa: E402
 from modfl.core.atomic import atomic_write_text  # noqa: E402
 from modfl.core.nodes import ClientData, build_node  # noqa: E402
 from modfl.core.rundir import load_tensors, save_tensors  # noqa: E402
+from modfl.core.threads import apply_threads  # noqa: E402
 from modfl.core.transport import ClientNode  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
@@ -120,6 +121,9 @@ def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
     if kind not in wire.KINDS:
         raise UserError(f"unknown modfl message type {kind!r}")
     rec = content["modfl"]
+    if "threads" in rec:
+        # the run's thread count, before the node computes anything: float32 sums depend on it
+        apply_threads(int(rec["threads"]))
     node, h, spath = _node(rec, context)
     for b in wire.broadcasts_of(content):
         node.receive(b)

@@ -5,6 +5,7 @@ This module imports without flwr (so `modfl plugins` lists it either way); the f
 
 from __future__ import annotations
 
+from modfl.core.closing import CLOSING_PARAMS, Closing
 from modfl.core.params import Param
 from modfl.core.plugins import REMOTE, SPAWNS, TransportSpec
 from modfl.engines.flower import require_flower
@@ -19,18 +20,21 @@ def _flower_simulation(context, cpus_per_client: float = 1.0, gpus_per_client: f
     return simulation.start(context.config, context.run_dir, context.client_samples,
                             cpus_per_client=cpus_per_client, gpus_per_client=gpus_per_client,
                             start_timeout_s=start_timeout_s, reply_timeout_s=reply_timeout_s or None,
-                            verbose=verbose)
+                            verbose=verbose, threads=context.threads)
 
 
-def _flower_deployment(context, link, wait_nodes_s: float = 600.0, reply_timeout_s: float = 0.0):
+def _flower_deployment(context, link, wait_nodes_s: float = 600.0, reply_timeout_s: float = 0.0,
+                       deadline_s: float = 0.0, quorum: int = 0, poll_s: float = 1.0):
     """`link`: the Grid the deployment's ServerApp was handed (its SuperLink connection)."""
     require_flower()
     from modfl.engines.flower.server import FlowerTransport
     return FlowerTransport(link, context.config, int(context.config["run"]["clients"]), log_dir=context.run_dir,
-                           wait_nodes_s=wait_nodes_s, reply_timeout_s=reply_timeout_s or None)
+                           wait_nodes_s=wait_nodes_s, reply_timeout_s=reply_timeout_s or None, poll_s=poll_s,
+                           closing=Closing.of(deadline_s, quorum), threads=context.threads)
 
 
-REPLY_TIMEOUT = Param("reply_timeout_s", float, 0.0, "seconds a phase may wait for the replies (0: no limit)", min=0.0)
+REPLY_TIMEOUT = Param("reply_timeout_s", float, 0.0, "seconds a phase may wait for the replies before the run fails "
+                      "(0: no limit)", min=0.0)
 
 PLUGIN = TransportSpec(
     name="flower",
@@ -54,5 +58,6 @@ DEPLOYMENT_PLUGIN = TransportSpec(
     kind=REMOTE,
     launcher="flwr run (the modfl Flower App, docs/flower.md)",
     params=(Param("wait_nodes_s", float, 600.0, "seconds to wait for every SuperNode to connect", min=1.0),
-            REPLY_TIMEOUT),
+            REPLY_TIMEOUT, *CLOSING_PARAMS,
+            Param("poll_s", float, 1.0, "seconds between looks for the nodes' replies", min=0.01)),
 )

@@ -26,6 +26,10 @@ from modfl.engines.flower import require_flower
 
 require_flower()
 
+from flwr.app import Message  # noqa: E402
+from flwr.serverapp import Grid  # noqa: E402
+
+from modfl.core.closing import Closing, Closures  # noqa: E402
 from modfl.core.coding import split_codec_state  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply, Transport  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
@@ -33,34 +37,57 @@ from modfl.engines.flower.client_app import config_hash  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
 
 LOG_FILE = "flower_messages.csv"
+CLOSURES_DIR = "flower_closures"      # phases closed at their deadline (core/closing.py), in the run directory
 LOG_FIELDS = ("round", "phase_index", "client", "kind", "record", "direction", "tensor_bytes", "record_bytes")
+
+
+# Flower's error codes for a message that got lost rather than refused (flwr.common.constant.ErrorCode): the node went
+# offline (its heartbeat stopped), or the message or its reply expired. Such a message is sent again once its client's
+# node is back; any other error reply (the ClientApp raised, crashed or could not load) fails the run in one line.
+LOST_CODES = {3: "its message expired", 4: "its reply expired", 5: "its node went offline"}
 
 
 class FlowerTransport(Transport):
     """`grid`: a Flower Grid (the simulation's InMemoryGrid or a deployment's SuperLink connection).
 
-    `num_clients` nodes must connect within `wait_nodes_s`; `reply_timeout_s` (None: wait forever) bounds a phase.
+    `num_clients` nodes must connect within `wait_nodes_s`; `reply_timeout_s` (None: wait forever) bounds a phase and
+    fails the run when it passes. `closing` (docs/filedrop.md's deadline and quorum, `core/closing.py`): a phase closes
+    at its deadline when a quorum answered, the others absent (their late replies are never read); the closures are
+    recorded in `log_dir/flower_closures/`. A node that goes offline in a phase is sent its message again when it is
+    back (a restarted SuperNode, with its state-dir, or a new node that says the same partition-id in its hello).
+    `threads`: the run's torch thread count, which every node uses (so a node computes what the memory engine does).
     """
 
     def __init__(self, grid, config: Mapping, num_clients: int, *, log_dir: Path | None = None,
-                 wait_nodes_s: float = 120.0, reply_timeout_s: float | None = None, poll_s: float = 0.2):
+                 wait_nodes_s: float = 120.0, reply_timeout_s: float | None = None, poll_s: float = 0.2,
+                 closing: Closing | None = None, threads: int = 0):
         self.grid = grid
         self.config_json = json.dumps(config, sort_keys=True)
         self.hash = config_hash(self.config_json)
         self.n = int(num_clients)
         self.reply_timeout_s = reply_timeout_s
+        self.poll_s = poll_s
+        self.closing = closing or Closing()
+        self.threads = int(threads)
         self.log_path = Path(log_dir) / LOG_FILE if log_dir is not None else None
+        self.closures = Closures(Path(log_dir) / CLOSURES_DIR) if log_dir is not None else None
         # per client: broadcasts not delivered yet, as (round, phase index, tensors), oldest first
         self.pending: dict[int, list[tuple[int, int, dict[str, torch.Tensor]]]] = {c: [] for c in range(self.n)}
         self.node_of: dict[int, int] = {}
         self.samples: dict[int, int] = {}
         self._where = (-1, -1)          # round and phase index of the last work, for broadcasts and the log
+        self._planned: tuple[int, ...] = ()
+        self._absent: tuple[int, ...] = ()
+        self._states: dict[int, dict[str, torch.Tensor]] = {}     # the last state each client handed over
         self._closed = False
-        self._connect(wait_nodes_s, poll_s)
+        self._connect(wait_nodes_s)
 
     def enrolled(self) -> dict[int, int]:
         """The sample count each node declared in its hello (its weight, and the most its replies may claim)."""
         return dict(self.samples)
+
+    def absent(self) -> tuple[int, ...]:
+        return self._absent
 
     # -- messages ---------------------------------------------------------------------------------------------------------
     def _log(self, rows: list[tuple]) -> None:
@@ -82,31 +109,76 @@ class FlowerTransport(Transport):
             rows.append((row_r, row_pi, cid, kind, name, direction, tb, rec.count_bytes()))
         return rows
 
-    def _exchange(self, kind: str, contents: Mapping[int, object], r: int, pi: int) -> dict:
-        """Send one message per client, wait for every reply; returns {client: reply content}."""
+    def _message(self, content, kind: str, node: int, group: str):
+        if isinstance(self.grid, Grid):
+            return Message(content, dst_node_id=node, message_type=kind, group_id=group)
+        return self.grid.create_message(content, kind, node, group)      # a test's Grid without a Flower runtime
+
+    def _push(self, kind: str, contents: Mapping[int, object], r: int, pi: int) -> dict[str, int]:
+        """Send one message per client; returns {message id: client}."""
+        msgs = [(cid, self._message(content, kind, self.node_of[cid], f"r{r}p{pi}"))
+                for cid, content in contents.items()]
+        ids = list(self.grid.push_messages([m for _, m in msgs]))
+        if len(ids) != len(msgs) or None in ids:
+            raise UserError(f"round {r} phase {pi}: the SuperLink refused some {kind} messages (too large for it?); "
+                            "see its log")
+        self._log([row for cid, _ in msgs for row in self._rows(r, pi, cid, kind, "down", contents[cid],
+                                                                 self.pending[cid])])
+        return {mid: cid for (cid, _), mid in zip(msgs, ids)}
+
+    def _exchange(self, kind: str, contents: Mapping[int, object], r: int, pi: int,
+                  closing: Closing | None = None) -> dict:
+        """Send one message per client and collect the replies: {client: reply content}. Every client must answer,
+        unless `closing` closes the exchange at its deadline with a quorum (the others are then `self._absent`; for
+        anything but training the deadline alone closes it). A client whose message got lost (its node went
+        offline) is sent it again once its node is back."""
         if self._closed:
             raise RuntimeError("the flower transport was closed")
-        msgs, rows, by_node = [], [], {}
-        for cid, content in contents.items():
-            node = self.node_of[cid]
-            by_node[node] = cid
-            msgs.append(self.grid.create_message(content, kind, node, f"r{r}p{pi}"))
-            rows += self._rows(r, pi, cid, kind, "down", content, self.pending[cid])
-        self._log(rows)
+        t0 = time.monotonic()
+        sent = self._push(kind, contents, r, pi)
         got: dict[int, object] = {}
-        for reply in self.grid.send_and_receive(msgs, timeout=self.reply_timeout_s):
-            node = reply.metadata.src_node_id
-            cid = by_node.get(node)
-            if cid is None or cid in got:
-                continue            # a stray or duplicate reply: not one of this exchange's messages
-            if reply.has_error():
-                raise UserError(f"client {cid} (Flower node {node}) failed on {kind} in round {r} phase {pi}: "
-                                f"{_reason(reply.error.reason)}")
-            got[cid] = reply.content
-        missing = sorted(set(contents) - set(got))
-        if missing:
-            raise UserError(f"round {r} phase {pi}: no {kind} reply from client(s) {missing} within "
-                            f"{self.reply_timeout_s} s")
+        lost: dict[int, str] = {}           # client -> why its message was lost (waiting for its node to return)
+        announced: set[int] = set()
+        self._absent = ()
+        while True:
+            waiting = [mid for mid, c in sent.items() if c not in got and c not in lost]
+            for reply in (self.grid.pull_messages(waiting) if waiting else ()):
+                cid = sent.get(reply.metadata.reply_to_message_id)
+                if cid is None or cid in got or cid in lost:
+                    continue            # a stray or duplicate reply: not one of this exchange's messages
+                if reply.has_error():
+                    why = LOST_CODES.get(int(reply.error.code))
+                    if why is None:
+                        raise UserError(f"client {cid} (Flower node {self.node_of[cid]}) failed on {kind} in round "
+                                        f"{r} phase {pi}: {_reason(reply.error.reason)}")
+                    lost[cid] = why
+                    continue
+                got[cid] = reply.content
+            pending = sorted(set(contents) - set(got))
+            if not pending:
+                break
+            waited = time.monotonic() - t0
+            if closing is not None and (closing.due(waited, len(got)) if kind == wire.TRAIN else
+                                        closing.deadline_s is not None and waited >= closing.deadline_s):
+                self._absent = tuple(pending)
+                break
+            if self.reply_timeout_s is not None and waited > self.reply_timeout_s:
+                nodes = ", ".join(f"{c} (Flower node {self.node_of[c]}{': ' + lost[c] if c in lost else ''})"
+                                  for c in pending)
+                raise UserError(f"round {r} phase {pi}: no {kind} reply from client(s) {nodes} after {waited:.1f} s "
+                                f"(reply-timeout-s {self.reply_timeout_s:g}); restart their SuperNodes with the same "
+                                "state-dir, or give deadline-s and quorum to close phases without them")
+            if lost:
+                back = self._rejoined(lost)
+                if back:
+                    sent.update(self._push(kind, {c: contents[c] for c in back}, r, pi))
+                    for c in back:
+                        del lost[c]
+                elif set(lost) != announced:
+                    announced = set(lost)
+                    print(f"[modfl] round {r} phase {pi}: waiting for client(s) {sorted(lost)} to come back ("
+                          + "; ".join(f"{c}: {lost[c]}" for c in sorted(lost)) + ")", flush=True)
+            time.sleep(self.poll_s)
         rows = []
         for cid in sorted(got):
             rows += self._rows(r, pi, cid, kind, "up", got[cid])
@@ -114,53 +186,91 @@ class FlowerTransport(Transport):
         self._log(rows)
         return got
 
+    def _rejoined(self, lost: Mapping[int, str]) -> list[int]:
+        """The lost clients whose node is online again: the same Flower node id (a SuperNode restarted with its
+        authentication key), or a new node whose hello says the client's partition-id (a new node id)."""
+        online = set(self.grid.get_node_ids())
+        known = set(self.node_of.values())
+        new = sorted(online - known)
+        if new:
+            for pid, node in self._hello(new, 30.0).items():
+                if pid in lost:
+                    self.node_of[pid] = node
+        return sorted(c for c in lost if self.node_of[c] in online or self.node_of[c] in new)
+
     def _content(self, kind: str, cid: int, **kw):
-        return wire.server_content(kind, self.hash, broadcasts=[t for _, _, t in self.pending[cid]], **kw)
+        return wire.server_content(kind, self.hash, broadcasts=[t for _, _, t in self.pending[cid]],
+                                   threads=self.threads, **kw)
 
     # -- setup ------------------------------------------------------------------------------------------------------------
-    def _connect(self, wait_s: float, poll_s: float) -> None:
-        deadline = time.monotonic() + wait_s
-        while True:
-            nodes = sorted(self.grid.get_node_ids())
-            if len(nodes) >= self.n:
-                break
-            if time.monotonic() > deadline:
-                raise UserError(f"only {len(nodes)} of {self.n} Flower nodes connected within {wait_s:g} s; start one "
-                                "SuperNode per client (docs/flower.md)")
-            time.sleep(poll_s)
-        # hello: every node gets the config and says which partition (modfl client) it is
-        msgs = {node: self.grid.create_message(wire.server_content(wire.HELLO, self.hash,
-                                                                   config=json.loads(self.config_json)),
-                                               wire.HELLO, node, "hello") for node in nodes}
+    def _hello(self, nodes: Sequence[int], timeout_s: float) -> dict[int, int]:
+        """Greet `nodes`: each gets the config and says which partition (modfl client) it is; {partition: node}."""
+        contents = {node: wire.server_content(wire.HELLO, self.hash, config=json.loads(self.config_json),
+                                              threads=self.threads) for node in nodes}
+        msgs = {node: self._message(contents[node], wire.HELLO, node, "hello") for node in nodes}
         seen: dict[int, int] = {}
         hello_rows = []
-        for reply in self.grid.send_and_receive(list(msgs.values()), timeout=max(wait_s, 1.0)):
+        for reply in self.grid.send_and_receive(list(msgs.values()), timeout=timeout_s):
             node = reply.metadata.src_node_id
             if reply.has_error():
+                if int(reply.error.code) in LOST_CODES:
+                    continue
                 raise UserError(f"Flower node {node} refused the federation: {_reason(reply.error.reason)}")
             rec = reply.content["modfl"]
             pid = int(rec["partition-id"])
             if pid in seen:
                 raise UserError(f"Flower nodes {seen[pid]} and {node} both say partition-id={pid}; give every "
                                 "SuperNode its own partition-id")
+            if not 0 <= pid < self.n:
+                raise UserError(f"Flower node {node} says partition-id={pid}, outside this federation's clients "
+                                f"0..{self.n - 1}")
             seen[pid] = node
-            self.samples[pid] = int(rec["num-samples"])
-            hello_rows += self._rows(-1, -1, pid, wire.HELLO, "down", msgs[node].content)
+            samples = int(rec["num-samples"])
+            if self.samples.setdefault(pid, samples) != samples:
+                raise UserError(f"Flower node {node} says partition-id={pid} with {samples} samples, but that client "
+                                f"joined with {self.samples[pid]}; a rejoining node must hold the same data")
+            hello_rows += self._rows(-1, -1, pid, wire.HELLO, "down", contents[node])
             hello_rows += self._rows(-1, -1, pid, wire.HELLO, "up", reply.content)
+        self._log(hello_rows)
+        return seen
+
+    def _connect(self, wait_s: float) -> None:
+        deadline = time.monotonic() + wait_s
+        t0 = time.monotonic()
+        while True:
+            nodes = sorted(self.grid.get_node_ids())
+            if len(nodes) >= self.n:
+                break
+            if time.monotonic() > deadline:
+                raise UserError(f"only {len(nodes)} of {self.n} Flower nodes connected within "
+                                f"{time.monotonic() - t0:.0f} s (wait-nodes-s {wait_s:g}); start one SuperNode per "
+                                "client (docs/flower.md), or a longer wait-nodes-s")
+            time.sleep(self.poll_s)
+        seen = self._hello(nodes, max(wait_s, 1.0))
         missing = sorted(set(range(self.n)) - set(seen))
         if missing:
             raise UserError(f"no Flower node holds partition(s) {missing}; start SuperNodes with "
                             f"--node-config 'partition-id=I' for I in 0..{self.n - 1}")
         self.node_of = seen
-        self._log(hello_rows)
 
     # -- the Transport contract ------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
         r, pi = work.round, work.phase_index
         self._where = (r, pi)
-        contents = {cid: self._content(wire.TRAIN, cid, download=work.download, work=work)
-                    for cid in sorted(work.clients)}
-        got = self._exchange(wire.TRAIN, contents, r, pi)
+        self._planned = tuple(sorted(work.clients))
+        wanted, absent = list(self._planned), ()
+        closed = self.closures.participants(r, pi, wanted) if self.closures is not None else None
+        if closed is not None:
+            # a replay (resume) of a phase that closed at its deadline: the same participants, the same absentees
+            wanted, absent = closed
+        contents = {cid: self._content(wire.TRAIN, cid, download=work.download, work=work) for cid in wanted}
+        got = self._exchange(wire.TRAIN, contents, r, pi, None if closed is not None else self.closing)
+        if closed is None and self._absent:
+            if self.closures is not None:
+                self.closures.record(r, pi, sorted(got), self._absent)
+            print(f"[modfl] round {r} phase {pi}: deadline reached, closing with {len(got)} of {len(wanted)} "
+                  f"(absent: {', '.join(map(str, self._absent))}; their late replies are ignored)", flush=True)
+        self._absent = tuple(sorted(set(absent) | set(self._absent)))
         layout = work.upload_layout
         if layout is None:      # a PhaseWork made without one (a plugin's loop): the upload keys, any shape
             layout = {k: None for k in work.upload_keys}
@@ -173,14 +283,20 @@ class FlowerTransport(Transport):
         # a snapshot: the loop updates the global model in place after this call
         snap = {k: v.detach().to("cpu").clone() for k, v in tensors.items()}
         r, pi = self._where
-        for cid in clients:
+        # every client the work named, as the file drop does: an absent one applies it with its next message and
+        # starts from the global model (the ledger counts the participants' bytes only)
+        for cid in sorted(set(clients) | set(self._planned)):
             self.pending[cid].append((r, pi, snap))
 
     def client_states(self) -> dict[int, dict[str, torch.Tensor]]:
-        """Every node's whole state, what a checkpoint keeps: its model and, with codecs, its mirror and residuals."""
+        """Every node's whole state, what a checkpoint keeps: its model and, with codecs, its mirror and residuals.
+        With a deadline, a node that does not answer in time keeps the state it last handed over (or restored)."""
         r, pi = self._where
-        got = self._exchange(wire.STATE, {c: self._content(wire.STATE, c) for c in range(self.n)}, r, pi)
-        return {c: wire.from_record(got[c]["state"]) for c in sorted(got)}
+        got = self._exchange(wire.STATE, {c: self._content(wire.STATE, c) for c in range(self.n)}, r, pi,
+                             self.closing)
+        self._states.update({c: wire.from_record(got[c]["state"]) for c in got})
+        self._absent = ()
+        return {c: self._states[c] for c in sorted(self._states)}
 
     def client_models(self, round: int) -> dict[int, dict[str, torch.Tensor]]:
         """Every node's own model (iso's evaluation and final client models): its state without the codec state."""
@@ -190,6 +306,7 @@ class FlowerTransport(Transport):
         r, pi = self._where
         self._exchange(wire.RESTORE, {c: self._content(wire.RESTORE, c, state=st) for c, st in states.items()},
                        r, pi)
+        self._states.update({c: dict(st) for c, st in states.items()})
 
     def close(self) -> None:
         """Deliver the broadcasts still pending (the last phase's), so the clients end on the server's model."""
@@ -198,7 +315,7 @@ class FlowerTransport(Transport):
         waiting = [c for c in range(self.n) if self.pending[c]]
         if waiting:
             r, pi = self._where
-            self._exchange(wire.APPLY, {c: self._content(wire.APPLY, c) for c in waiting}, r, pi)
+            self._exchange(wire.APPLY, {c: self._content(wire.APPLY, c) for c in waiting}, r, pi, self.closing)
         self._closed = True
 
 

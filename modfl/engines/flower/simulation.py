@@ -106,14 +106,14 @@ class SimulationTransport(FlowerTransport):
 
 def start(config: Mapping, run_dir: Path | None, client_samples: Mapping[int, int], *, cpus_per_client: float,
           gpus_per_client: float, start_timeout_s: float, reply_timeout_s: float | None,
-          verbose: bool) -> SimulationTransport:
+          verbose: bool, threads: int = 0) -> SimulationTransport:
     n = int(config["run"]["clients"])
     t0 = time.monotonic()
     sim = Simulation(n, cpus_per_client, gpus_per_client, verbose)
     grid = sim.grid(start_timeout_s)
     tr = SimulationTransport(sim, grid, config, n, log_dir=run_dir,
                              wait_nodes_s=max(1.0, start_timeout_s - (time.monotonic() - t0)),
-                             reply_timeout_s=reply_timeout_s)
+                             reply_timeout_s=reply_timeout_s, threads=threads)
     for c, s in client_samples.items():
         if tr.samples.get(c) != int(s):
             tr.close()

@@ -1,0 +1,156 @@
+"""Flower with nodes that drop out, come late or come back (over the fake Grid of tests/flowerutil.py, no Ray): the
+file drop's deadline-and-quorum rule (core/closing.py), the closure recorded in the run directory, late replies never
+read, a lost message sent again to the node that rejoins, and every message telling the node the run's thread count."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+pytest.importorskip("flwr")
+
+from flowerutil import FakeGrid  # noqa: E402
+from modfl.core.closing import Closing  # noqa: E402
+from modfl.engines.flower import wire  # noqa: E402
+from modfl.engines.flower.server import CLOSURES_DIR, FlowerTransport  # noqa: E402
+from modfl.errors import UserError  # noqa: E402
+from modfl.session import Assembled, resolve_config, with_transport  # noqa: E402
+
+FIRST = 7000        # FakeGrid's first node id: client i is node FIRST + i
+
+
+def _config(strategy="fedavg", clients=3, rounds=2, **extra):
+    flags = {"strategy": strategy, "model": "toy", "clients": clients, "rounds": rounds, "seed": 1, "eval_every": 0,
+             "threads": 1}
+    return resolve_config(flags, {"samples_per_client": 24, **extra}, None)
+
+
+def _run(cfg, run_dir, grid, **opts):
+    fl = Assembled(with_transport(cfg, "flower-deployment", poll_s=0.01, **opts), run_dir, link=grid)
+    fl.federation.run()
+    fl.transport.close()
+    return fl
+
+
+def _ledger(run_dir):
+    with (run_dir / "ledger.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+class _Quiet(FakeGrid):
+    """Client `who`'s node takes its hello, then never answers again (a robot that left)."""
+
+    def __init__(self, n, who, **kw):
+        super().__init__(n, **kw)
+        self.who = FIRST + who
+
+    def push_messages(self, messages):
+        messages = list(messages)
+        if any(m.metadata.message_type != wire.HELLO for m in messages):
+            self.silent.add(self.who)
+        return super().push_messages(messages)
+
+
+def test_a_node_that_never_answers_leaves_the_phase_closing_at_its_deadline_with_a_quorum(tmp_path):
+    cfg = _config(rounds=2)
+    fl = _run(cfg, tmp_path, _Quiet(3, 2), deadline_s=0.05, quorum=2)
+    assert fl.federation.state.next_round == 2
+    closures = sorted((tmp_path / CLOSURES_DIR).glob("*.json"))
+    assert [c.name for c in closures] == ["r0000-p0.json", "r0001-p0.json"]
+    assert json.loads(closures[0].read_text()) == {"round": 0, "phase": 0, "participants": [0, 1], "absent": [2]}
+    # the ledger counts what moved: client 2 was sent its work, but uploaded nothing and got no broadcast
+    rows = _ledger(tmp_path)
+    assert not [r for r in rows if r["client"] == "2" and r["direction"] == "up"]
+    assert {r["client"] for r in rows if r["direction"] == "up"} == {"0", "1"}
+
+
+def test_without_a_quorum_the_phase_waits_and_the_timeout_names_the_node_phase_and_real_time():
+    cfg = _config(rounds=1)
+    grid = _Quiet(3, 1)
+    tr = FlowerTransport(grid, cfg, 3, reply_timeout_s=0.3, poll_s=0.01, closing=Closing(0.05, 3))
+    from modfl.core.transport import PhaseWork
+    w = PhaseWork(0, 0, "full", (0, 1, 2), {}, (), None, (), 1)
+    with pytest.raises(UserError) as e:
+        list(tr.run_phase(w))
+    msg = str(e.value)
+    assert "\n" not in msg and "round 0 phase 0" in msg and f"client(s) 1 (Flower node {FIRST + 1})" in msg
+    took = float(msg.split(" after ")[1].split(" s")[0])
+    assert 0.3 <= took < 5
+
+
+def test_a_late_reply_is_ignored_and_the_late_node_is_used_again_from_the_next_phase(tmp_path):
+    cfg = _config(rounds=3)
+
+    class Late(FakeGrid):
+        """Client 2 answers round 0's work only after that phase closed."""
+        def push_messages(self, messages):
+            messages = list(messages)
+            groups = {m.metadata.group_id for m in messages}
+            if "r0p0" in groups:
+                self.hold.add(FIRST + 2)
+            elif "r1p0" in groups:
+                self.release(FIRST + 2)       # its round-0 reply arrives now, late
+            return super().push_messages(messages)
+
+    fl = _run(cfg, tmp_path, Late(3), deadline_s=0.05, quorum=2)
+    assert fl.federation.state.next_round == 3
+    ups = [(r["round"], r["client"]) for r in _ledger(tmp_path) if r["direction"] == "up"]
+    # round 0 without client 2; its late reply counted nowhere; rounds 1 and 2 with it, once per round
+    assert sorted({c for rnd, c in ups if rnd == "0"}) == ["0", "1"]
+    for rnd in ("1", "2"):      # the ledger has a row per client and module: as many for each client, once each
+        per = [sum(1 for r, c in ups if r == rnd and c == cid) for cid in ("0", "1", "2")]
+        assert per[0] > 0 and per == [per[0]] * 3
+    assert [p.name for p in (tmp_path / CLOSURES_DIR).glob("*.json")] == ["r0000-p0.json"]
+
+
+def test_a_node_lost_in_a_phase_and_back_gets_its_message_again_and_the_run_equals_memory(tmp_path):
+    cfg = _config("adaptive", clients=3, rounds=2)
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+
+    class Lost(FakeGrid):
+        """Client 1's node goes offline with round 0's first message (its heartbeat stops: Flower answers "node
+        unavailable"), and is back at the server's next look at the nodes (a SuperNode restarted with its state)."""
+        def __init__(self, n):
+            super().__init__(n)
+            self.gone = False
+
+        def push_messages(self, messages):
+            messages = list(messages)
+            if not self.gone and any(m.metadata.group_id == "r0p0" for m in messages):
+                self.gone = True
+                self.hold.add(FIRST + 1)
+                ids = super().push_messages(messages)
+                self.offline(FIRST + 1)
+                self.hold.discard(FIRST + 1)
+                return ids
+            return super().push_messages(messages)
+
+        def get_node_ids(self):
+            ids = super().get_node_ids()
+            if self.down:
+                for n in list(self.down):
+                    self.online(n)
+            return ids
+
+    grid = Lost(3)
+    fl = _run(cfg, tmp_path, grid)
+    assert grid.gone
+    assert all(torch.equal(fl.federation.global_state[k], mem.federation.global_state[k])
+               for k in mem.federation.global_state)
+    assert not (tmp_path / CLOSURES_DIR).exists()
+
+
+def test_every_message_carries_the_runs_thread_count_and_the_node_uses_it(tmp_path):
+    cfg = _config(rounds=1)
+    grid = FakeGrid(3)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        tr = FlowerTransport(grid, cfg, 3, threads=1, poll_s=0.01)
+        assert all(m.content["modfl"]["threads"] == 1 for m in grid.sent)
+        assert torch.get_num_threads() == 1
+        tr.close()
+    finally:
+        torch.set_num_threads(before)
