@@ -62,7 +62,8 @@ def train(
     show_help: bool = typer.Option(False, "--help", "-h", help="show this help (with --strategy/--model: their options)"),
 ) -> None:
     """Train a federation. Every run parameter is a flag (below); strategy, model, task and transport options (e.g.
-    --zeta, --phi, --samples-per-client) are accepted as extra flags."""
+    --zeta, --phi, --samples-per-client, --cpus-per-client) are accepted as extra flags: `--help --transport flower`
+    lists a transport's own."""
     if show_help:
         out.print(ctx.get_help())
         _plugin_help(strategy, model, run.get("transport"))

@@ -154,3 +154,31 @@ def test_every_message_carries_the_runs_thread_count_and_the_node_uses_it(tmp_pa
         tr.close()
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_deployed_serverapp_killed_mid_run_resumes_with_the_same_command_and_ends_as_the_uninterrupted_run(tmp_path):
+    from modfl.engines.flower.server_app import run_deployed
+    cfg = _config("adaptive", clients=3, rounds=3)
+    cfg["run"]["out"] = str(tmp_path / "runs")
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+
+    class Dies(FakeGrid):
+        """The ServerApp's process dies when it starts round 2 (after round 1's checkpoint)."""
+        def push_messages(self, messages):
+            messages = list(messages)
+            if any(m.metadata.group_id == "r2p0" for m in messages):
+                raise KeyboardInterrupt
+            return super().push_messages(messages)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_deployed(Dies(3), cfg, wait_nodes_s=5)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert not (run_dir / "summary.json").exists()
+    # the same command, the SuperNodes fresh (their Contexts gone): the run continues from its round-1 checkpoint
+    summary = run_deployed(FakeGrid(3), cfg, wait_nodes_s=5)
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == [run_dir.name]
+    assert summary["rounds_completed"] == 3
+    from safetensors.torch import load_file
+    final = load_file(str(run_dir / "final.safetensors"))
+    assert all(torch.equal(final[k], mem.federation.global_state[k]) for k in mem.federation.global_state)

@@ -111,8 +111,11 @@ class FlowerTransport(Transport):
 
     def _message(self, content, kind: str, node: int, group: str):
         if isinstance(self.grid, Grid):
-            return Message(content, dst_node_id=node, message_type=kind, group_id=group)
-        return self.grid.create_message(content, kind, node, group)      # a test's Grid without a Flower runtime
+            try:
+                return Message(content, dst_node_id=node, message_type=kind, group_id=group)
+            except RuntimeError:        # no run identity in this process (Flower sets it in its runtimes)
+                pass
+        return self.grid.create_message(content, kind, node, group)      # also a test's Grid without Flower
 
     def _push(self, kind: str, contents: Mapping[int, object], r: int, pi: int) -> dict[str, int]:
         """Send one message per client; returns {message id: client}."""
