@@ -39,7 +39,7 @@ class Closing:
         return cls(deadline_s or None, quorum or None)
 
     def due(self, waited_s: float, arrived: int) -> bool:
-        """Whether a phase whose work went out `waited_s` ago, with `arrived` answers in, closes now without the rest."""
+        """Whether a phase whose work went out `waited_s` ago, with `arrived` answers in, closes without the rest."""
         return self.deadline_s is not None and waited_s >= self.deadline_s and arrived >= (self.quorum or 1)
 
 

@@ -13,7 +13,6 @@ directory (never in the drop), so a replay closes it the same way.
 
 from __future__ import annotations
 
-import json
 import os
 import secrets
 import shutil
@@ -320,8 +319,8 @@ class FileDropTransport(Transport):
             if not pending:
                 return
             if closed is not None:
-                raise UserError(f"{self.closures.path(r, p)}: records participants whose updates are gone from the drop; "
-                                "restore them or start a new federation")
+                raise UserError(f"{self.closures.path(r, p)}: records participants whose updates are gone from the "
+                                "drop; restore them or start a new federation")
             waited = time.time() - published
             arrived = len(wanted) - len(pending)
             if self.closing.due(waited, arrived):
