@@ -5,9 +5,10 @@
 Two measurements, both in this one process and reported as ratios:
 1. **A/B wall time**: the same run without loggers and with `--log tensorboard,mlflow`, interleaved (ABBA...) for the
    `toy` model (`--toy-reps` pairs), and once each for the default job (`--default`: EconomicGrasp tiny, a2, 12
-   rounds, 4 x 5 scenes — ~5 min per run on a quiet 2-core machine). Each logged run writes to a fresh store, so its
-   one-time costs (imports on the first run of the process, MLflow creating its SQLite tables) are inside the figure
-   where they occur; the first logged run is reported separately because the imports are paid only there.
+   rounds, 4 x 5 scenes — ~5 min per run on a quiet 2-core machine). The logged runs share one output folder, so
+   they share MLflow's default store `<out>/mlflow.db`, as a user's runs under `runs/` do: the first logged run of
+   the process pays the one-time costs (the imports, MLflow creating the store's tables), which are reported
+   separately; later runs show the steady-state cost.
 2. **Time inside the loggers**: every event call of the logged run is timed (`Observers.emit` per observer), so the
    loggers' own seconds are known exactly even when a shared machine's load makes A/B wall times noisy; the first-use
    import time of `torch.utils.tensorboard` and `mlflow` is measured separately.
@@ -95,7 +96,7 @@ def main() -> None:
                 order = (False, True) if i % 2 == 0 else (True, False)
                 for log in order:
                     spent.clear()
-                    w = _run(cfg, Path(tmp) / f"{name}-{i}-{log}", log)
+                    w = _run(cfg, Path(tmp) / ("logged" if log else f"plain-{name}-{i}"), log)
                     (logged if log else plain).append(w)
                     if log:
                         inside.append(spent.get("tensorboard", 0.0) + spent.get("mlflow", 0.0))
