@@ -235,7 +235,12 @@ def test_a_restarted_supernode_keeps_its_residuals(tmp_path):
         client_app._NODES.clear()
         restarts.append(line["round"])
 
-    fl.federation.hooks.phase_end = restart
+    from modfl.core.observer import Observer
+
+    class Restarts(Observer):
+        def phase_end(self, line, moved):
+            restart(line)
+    fl.federation.observers.add(Restarts())
     fl.federation.run()
     fl.transport.close()
     assert len(restarts) >= 6
