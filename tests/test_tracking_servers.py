@@ -74,23 +74,12 @@ class _Server:
 
 def test_tensorboard_and_mlflow_servers_show_a_suites_ap_series(tmp_path, ci_root):
     suite = tmp_path / "trk.toml"
-    suite.write_text(f"""
-name = "trk"
-seeds = [0]
-methods = ["t1", "a2"]
-[run]
-clients = 2
-rounds = 1
-eval_every = 1
-log = ["tensorboard", "mlflow"]
-[model]
-name = "economicgrasp"
-preset = "tiny"
-[task]
-data_root = "{ci_root}"
-scenes_per_client = 1
-eval_frames = 1
-""")
+    from modfl.core.rundir import dump_toml
+    suite.write_text(dump_toml({
+        "name": "trk", "seeds": [0], "methods": ["t1", "a2"],
+        "run": {"clients": 2, "rounds": 1, "eval_every": 1, "log": ["tensorboard", "mlflow"]},
+        "model": {"name": "economicgrasp", "preset": "tiny"},
+        "task": {"data_root": str(ci_root), "scenes_per_client": 1, "eval_frames": 1}}))
     out = tmp_path / "out"
     r = subprocess.run([str(BIN / "modfl"), "experiment", str(suite), "--out", str(out), "--jobs", "2"],
                        capture_output=True, text=True, timeout=1200)
