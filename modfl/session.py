@@ -340,7 +340,8 @@ class Assembled:
             partition=self.partition, global_state=global_state, rounds=run["rounds"], seed=run["seed"],
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
-            observers=build_observers(config, observers), config=config, config_hash=config_hash(identity(config)), client_samples=samples, threads=self.threads,
+            observers=build_observers(config, observers), config=config, config_hash=config_hash(identity(config)),
+            client_samples=samples, threads=self.threads,
             codecs=self.codecs, aggregator=run_aggregator(config), privacy=run_privacy(config))
 
     def _transport(self, ctx: TransportContext, link: Any):

@@ -135,7 +135,7 @@ class Federation:
         return RunStart(config=copy.deepcopy(self.config), run_dir=self.run_dir, modules=tuple(self.partition.names),
                         strategy=self.strategy.label(), codec=self.codec_summary(), clients=len(self.client_ids),
                         rounds=self.rounds, start_round=self.state.next_round,
-                        history=tuple(copy.deepcopy(self.metrics_lines)), ledger=copy.deepcopy(self.ledger),
+                        history=tuple(copy.deepcopy(self.metrics_lines)), ledger=self.ledger.copy(),
                         primary_metric=self.task.primary_metric, vocabulary=vocab.to_json() if vocab else None)
 
     def _run(self) -> dict:

@@ -38,6 +38,12 @@ class CommLedger:
         self.key_module = dict(key_module)
         self.rows: list[LedgerRow] = []
 
+    def copy(self) -> "CommLedger":
+        """An independent ledger with the same rows (rows are frozen, so sharing them is safe)."""
+        out = CommLedger(self.key_module)
+        out.rows = list(self.rows)
+        return out
+
     def record(self, round_: int, phase_index: int, phase: str, direction: str, client: int,
                tensors: Mapping[str, torch.Tensor]) -> int:
         per_module: dict[str, int] = defaultdict(int)

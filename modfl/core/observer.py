@@ -26,7 +26,7 @@ import copy
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping
 
 
 EVENTS = ("run_start", "phase_start", "client_done", "phase_end", "round_end", "evaluated", "checkpoint", "run_end",
@@ -103,26 +103,6 @@ def moved_bytes(rows: Iterable[Any]) -> dict[str, dict[str, int]]:
     for r in rows:
         d = out.setdefault(r.direction, {})
         d[r.module] = d.get(r.module, 0) + r.bytes
-    return out
-
-
-def phase_moved(ledger: Any, round_: int, phase_index: int) -> dict[str, dict[str, int]]:
-    """A logged phase's bytes per direction and module, from the ledger (a resumed run's history)."""
-    if ledger is None:
-        return {}
-    return moved_bytes(r for r in ledger.rows if r.round == round_ and r.phase_index == phase_index)
-
-
-def round_totals(lines: Sequence[dict]) -> dict[int, dict]:
-    """`round_end`'s totals for every round whose phase lines are in `lines` (a resumed run's history)."""
-    out: dict[int, dict] = {}
-    for ln in lines:
-        if ln.get("type") != "phase":
-            continue
-        t = out.setdefault(ln["round"], {"bytes_round": 0, "bytes_cum": 0, "wall_s": 0.0})
-        t["bytes_round"] += ln["bytes_up"] + ln["bytes_down"]
-        t["bytes_cum"] = ln["bytes_cum"]
-        t["wall_s"] += ln.get("wall_s", 0.0)
     return out
 
 

@@ -222,9 +222,8 @@ def run_config(shared: dict[str, dict[str, Any]], method: Method, seed: int) -> 
 def _tracking(cfg: dict, suite: str, method: str, out: Path) -> None:
     """A suite whose runs log (`[run] log`): every run says its suite and method, and MLflow runs share one store and
     one experiment, `<out>/mlflow.db` / the suite's name, unless the suite names others (docs/tracking.md)."""
-    names = cfg["run"].get("log") or []
-    if isinstance(names, str):
-        names = [n.strip() for n in names.split(",") if n.strip()]
+    from modfl.core.runparams import RUN_PARAM
+    names = RUN_PARAM["log"].coerce(cfg["run"].get("log") or [], f"suite {suite} [run] log")
     if not names:
         return
     log = cfg.setdefault("log", {})

@@ -5,6 +5,7 @@ that round and must not log it twice)."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Mapping
 
@@ -12,7 +13,7 @@ from modfl.core.observer import Observer, RunEnd, RunStart
 from modfl.tracking import scalars as S
 
 
-class ScalarLogger(Observer):
+class ScalarLogger(Observer, ABC):
     """Subclasses implement `open(run) -> set of (name, step) already stored` and `write(batch)` (`{step: {name:
     value}}`, one call per flush), and may extend `run_end`, `run_aborted`, `close`.
 
@@ -28,11 +29,13 @@ class ScalarLogger(Observer):
         self.run: RunStart | None = None
 
     # -- for subclasses -----------------------------------------------------------------------------------------------------
+    @abstractmethod
     def open(self, run: RunStart) -> set[tuple[str, int]]:
-        raise NotImplementedError
+        """Open the store; return the (name, step) pairs it already holds."""
 
+    @abstractmethod
     def write(self, batch: Mapping[int, Mapping[str, float]]) -> None:
-        raise NotImplementedError
+        """Write `{step: {name: value}}` to the store."""
 
     def flush(self) -> None:
         """Write what is buffered."""

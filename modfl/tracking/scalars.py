@@ -10,9 +10,9 @@ either tool.
 from __future__ import annotations
 
 import re
-from typing import Iterator, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
-from modfl.core.observer import phase_moved, round_totals
+from modfl.core.observer import moved_bytes
 
 _NOT_METRICS = ("type", "round", "bytes_cum")
 _BAD = re.compile(r"[^A-Za-z0-9_\-. /]")
@@ -76,6 +76,26 @@ def comm_scalars(line: Mapping, metric: str) -> dict[str, float]:
         split, name = k.rsplit("/", 1)
         if not metric or name == metric:
             out[tag("by_comm", split, name)] = v
+    return out
+
+
+def phase_moved(ledger: Any, round_: int, phase_index: int) -> dict[str, dict[str, int]]:
+    """A logged phase's bytes per direction and module, from the ledger (a resumed run's history)."""
+    if ledger is None:
+        return {}
+    return moved_bytes(r for r in ledger.rows if r.round == round_ and r.phase_index == phase_index)
+
+
+def round_totals(lines: Sequence[dict]) -> dict[int, dict]:
+    """`round_end`'s totals for every round whose phase lines are in `lines` (a resumed run's history)."""
+    out: dict[int, dict] = {}
+    for ln in lines:
+        if ln.get("type") != "phase":
+            continue
+        t = out.setdefault(ln["round"], {"bytes_round": 0, "bytes_cum": 0, "wall_s": 0.0})
+        t["bytes_round"] += ln["bytes_up"] + ln["bytes_down"]
+        t["bytes_cum"] = ln["bytes_cum"]
+        t["wall_s"] += ln.get("wall_s", 0.0)
     return out
 
 

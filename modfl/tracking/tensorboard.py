@@ -20,20 +20,24 @@ from modfl.tracking import scalars as S
 HPARAMS_TAG = "_hparams_/experiment"
 
 
-def read_scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:
-    """{name: [(step, value), ...]} of every scalar in a directory's event files, read with TensorBoard's own reader
-    (the same one its server uses)."""
+def _load(logdir: Path):
+    """A directory's event files, read with TensorBoard's own reader (the same one its server uses)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0, "tensors": 0})
     acc.Reload()
-    out = {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags().get("scalars", [])}
-    return out
+    return acc
 
 
-def has_hparams(logdir: Path) -> bool:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    acc = EventAccumulator(str(logdir), size_guidance={"tensors": 0})
-    acc.Reload()
+def _scalars(acc) -> dict[str, list[tuple[int, float]]]:
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags().get("scalars", [])}
+
+
+def read_scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:
+    """{name: [(step, value), ...]} of every scalar in a directory's event files."""
+    return _scalars(_load(logdir))
+
+
+def _has_hparams(acc) -> bool:
     try:
         return bool(acc.PluginTagToContent("hparams"))
     except KeyError:            # no event of that plugin yet
@@ -62,8 +66,9 @@ class TensorBoardLogger(ScalarLogger):
             raise UserError(f"--tensorboard-dir {logdir}: cannot create it ({e.strerror}); give a writable "
                             "directory") from None
         self.logdir = logdir
-        existing = read_scalars(logdir) if any(logdir.glob("events.out.tfevents.*")) else {}
-        self._hparams = bool(existing) and has_hparams(logdir)
+        acc = _load(logdir) if any(logdir.glob("events.out.tfevents.*")) else None
+        existing = _scalars(acc) if acc is not None else {}
+        self._hparams = acc is not None and _has_hparams(acc)
         from torch.utils.tensorboard import SummaryWriter
         self.writer = SummaryWriter(log_dir=str(logdir))
         return {(name, step) for name, pts in existing.items() for step, _ in pts}
