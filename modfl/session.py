@@ -38,7 +38,7 @@ from modfl.core.federation import Federation
 from modfl.core.observer import Observer, Observers, RunEnd
 from modfl.core.locks import lock_dir, unlock_dir
 from modfl.core.nodes import build_task, knobs, make_node, run_codecs
-from modfl.core.params import Param, check_file_types, resolve_params
+from modfl.core.params import NO_NEUTRAL, Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
 from modfl.core.privacy import Privacy, PrivacySpec
@@ -341,7 +341,7 @@ class Assembled:
             local_epochs=run["local_epochs"], run_dir=run_dir, eval_every=run["eval_every"],
             budget_bytes=None if run["budget_gb"] is None else int(run["budget_gb"] * 1e9),
             observers=build_observers(config, observers), config=config, config_hash=config_hash(identity(config)),
-            client_samples=samples, threads=self.threads,
+            older_hashes=identity_hashes(config)[1:], client_samples=samples, threads=self.threads,
             codecs=self.codecs, aggregator=run_aggregator(config), privacy=run_privacy(config))
 
     def _transport(self, ctx: TransportContext, link: Any):
@@ -394,6 +394,25 @@ def identity(config: Mapping[str, Any]) -> dict:
     if privacy.get("mode") not in (None, "", "none"):
         out["privacy"] = privacy        # and a run without DP
     return out
+
+
+def identity_hashes(config: Mapping[str, Any]) -> tuple[str, ...]:
+    """The run's identity hash, then the one a run of this config made before its newer parameters existed carries:
+    the identity without every parameter that sits at its `neutral` value (docs/architecture.md, "Resume"). So a run
+    started by an older modfl resumes after an upgrade, and an edit of any parameter is still refused."""
+    full = identity(config)
+    declared = {"run": RUN_PARAMS, **plugin_params(config["strategy"]["name"], config["model"]["name"])}
+    older = {sec: ({k: v for k, v in table.items() if not _at_neutral(declared.get(sec, ()), k, v)}
+                   if sec in ("run", "model", "strategy", "task") else table)
+             for sec, table in full.items()}
+    hashes = [config_hash(full)]
+    if older != full:
+        hashes.append(config_hash(older))
+    return tuple(hashes)
+
+
+def _at_neutral(params: Sequence[Param], key: str, value: Any) -> bool:
+    return any(p.name == key and p.neutral is not NO_NEUTRAL and p.neutral == value for p in params)
 
 
 # -- the one start ----------------------------------------------------------------------------------------------------

@@ -109,3 +109,54 @@ def test_two_resumes_at_once_one_runs_the_other_is_refused(tmp_path, modfl_bin):
     recs = [json.loads(x) for x in (Path(d) / "metrics.jsonl").read_text().splitlines()]
     keys = [(r["type"], r["round"], r.get("phase_index", r.get("phase"))) for r in recs]
     assert len(keys) == len(set(keys))
+
+
+# -- a run started before a parameter existed (an upgrade of modfl between stop and resume) -----------------------------
+def _upgrade_toy_task(monkeypatch, neutral):
+    """The toy task as a later modfl would ship it: one more knob, `shelves` (0 goes as before it existed)."""
+    import dataclasses
+
+    from modfl.core import plugins
+    from modfl.core.params import NO_NEUTRAL, Param
+    spec = plugins.load("tasks", "toy")
+    knob = Param("shelves", int, 0, "a knob added after the run started", min=0,
+                 neutral=NO_NEUTRAL if neutral is None else neutral)
+    build = spec.factory
+
+    def factory(num_clients, seed, hints=None, shelves=0, **knobs):
+        return build(num_clients, seed, hints, **knobs)
+    upgraded = dataclasses.replace(spec, config=None, factory=factory, params=spec.params + (knob,))
+    monkeypatch.setitem(plugins._cache, ("tasks", "toy"), upgraded)
+
+
+def _final(d: Path) -> dict:
+    from safetensors.torch import load_file
+    return load_file(str(d / "final.safetensors"))
+
+
+def test_a_run_an_older_modfl_started_resumes_after_an_upgrade_and_ends_as_if_uninterrupted(capsys, tmp_path,
+                                                                                             monkeypatch):
+    d = _run(capsys, tmp_path, rounds=2, name="old")
+    before = json.loads((d / "checkpoints" / "latest.json").read_text())["config_hash"]
+    _upgrade_toy_task(monkeypatch, neutral=0)
+    code, out, err = main(capsys, "train", "--resume", str(d), "--rounds", "3", "--json")
+    assert code == 0, err
+    # the run keeps the hash its files carry
+    assert json.loads((d / "checkpoints" / "latest.json").read_text())["config_hash"] == before
+    whole = _run(capsys, tmp_path, rounds=3, name="whole")
+    a, b = _final(d), _final(whole)
+    assert a.keys() == b.keys() and all(a[k].equal(b[k]) for k in a)
+
+
+def test_after_an_upgrade_a_knob_without_a_neutral_value_or_an_edited_one_is_still_refused(capsys, tmp_path,
+                                                                                          monkeypatch):
+    d = _run(capsys, tmp_path, rounds=2, name="old")
+    with monkeypatch.context() as m:
+        _upgrade_toy_task(m, neutral=None)
+        code, _, err = main(capsys, "train", "--resume", str(d), "--rounds", "3")
+        assert code == 2 and "Traceback" not in err and "no longer matches" in err, err
+    _upgrade_toy_task(monkeypatch, neutral=0)
+    cfg = d / "config.toml"
+    cfg.write_text(cfg.read_text().replace("[task]\n", "[task]\nshelves = 2\n"))
+    code, _, err = main(capsys, "train", "--resume", str(d), "--rounds", "3")
+    assert code == 2 and "Traceback" not in err and "no longer matches" in err, err

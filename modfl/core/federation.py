@@ -53,7 +53,7 @@ class Federation:
                  partition: ModulePartition, global_state: dict[str, torch.Tensor], rounds: int, seed: int,
                  local_epochs: int, run_dir: Path | None = None, eval_every: int = 1, budget_bytes: int | None = None,
                  observers: Observers | Sequence[Observer] = (), config: Mapping[str, Any] | None = None,
-                 config_hash: str = "", eval_splits: Sequence[str] | None = None,
+                 config_hash: str = "", older_hashes: Sequence[str] = (), eval_splits: Sequence[str] | None = None,
                  client_samples: dict[int, int] | None = None, threads: int | None = None,
                  codecs: Codecs | None = None, aggregator: Aggregator | None = None,
                  privacy: Privacy | None = None):
@@ -80,6 +80,9 @@ class Federation:
         self.observers = observers if isinstance(observers, Observers) else Observers(observers)
         self.config = dict(config or {})
         self.config_hash = config_hash
+        # the hashes this config's run carries when an older modfl started it (session.identity_hashes): a resume
+        # takes the one its checkpoints recorded
+        self.older_hashes = tuple(older_hashes)
         self.eval_splits = tuple(eval_splits) if eval_splits else tuple(task.splits)
         # S_m measures what training moved: the parameters; buffers travel and count as bytes, but not for S_m
         # unless a phase asks (docs/architecture.md, "The math")
@@ -480,7 +483,10 @@ class Federation:
                                                "wall_s", "ledger_rows"} <= set(info):
             raise UserError(f"{ck} is damaged (fields missing); the run cannot be resumed from it")
         integrity.check_seal(info, ck)
-        if info.get("config_hash") != self.config_hash:
+        recorded = info.get("config_hash")
+        if recorded != self.config_hash and recorded in self.older_hashes:
+            self.config_hash = recorded     # the run keeps the hash its files carry (started before newer parameters)
+        if recorded != self.config_hash:
             raise UserError(f"{self.rundir.config} no longer matches the run's checkpoints (it was edited); "
                             "restore it or start a new run")
         return info

@@ -12,6 +12,12 @@ from typing import Any, Iterable, Mapping
 
 from modfl.errors import ConfigError
 
+class _NoNeutral:
+    def __repr__(self) -> str:
+        return "NO_NEUTRAL"
+
+
+NO_NEUTRAL = _NoNeutral()      # the parameter has been there since run identities were first hashed
 _TYPES = {int: "int", float: "float", str: "str", bool: "bool", list: "list of names"}
 
 
@@ -27,6 +33,9 @@ class Param:
     nullable: bool = False
     #: floats: NaN and ±inf are refused unless a parameter says they mean something (a NaN lr trains garbage silently)
     allow_nonfinite: bool = False
+    #: a parameter added after runs existed: the value at which a run goes exactly as it did before the parameter
+    #: existed. Runs made then carry an identity hash without it, and resume still accepts them (session.identity_hashes)
+    neutral: Any = NO_NEUTRAL
 
     @property
     def flag(self) -> str:
@@ -122,8 +131,10 @@ class Knob:
     """
 
     def __init__(self, type: type, default: Any, help: str, *, choices: tuple | None = None,
-                 min: float | None = None, max: float | None = None, nullable: bool | None = None):
-        self.spec = (type, default, help, choices, min, max, default is None if nullable is None else nullable)
+                 min: float | None = None, max: float | None = None, nullable: bool | None = None,
+                 neutral: Any = NO_NEUTRAL):
+        self.spec = (type, default, help, choices, min, max, default is None if nullable is None else nullable,
+                     neutral)
         self.name = ""
 
     def __set_name__(self, owner, name: str) -> None:
@@ -131,8 +142,9 @@ class Knob:
 
     @property
     def param(self) -> Param:
-        type_, default, help_, choices, lo, hi, nullable = self.spec
-        return Param(self.name, type_, default, help_, choices=choices, min=lo, max=hi, nullable=nullable)
+        type_, default, help_, choices, lo, hi, nullable, neutral = self.spec
+        return Param(self.name, type_, default, help_, choices=choices, min=lo, max=hi, nullable=nullable,
+                     neutral=neutral)
 
     def __get__(self, obj, owner=None):
         if obj is None:

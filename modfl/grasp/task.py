@@ -65,14 +65,15 @@ class GPDTask(Task, Configurable):
     data_root = Knob(str, "", "GraspNet-1B root (default: the embedded synthetic benchmark, generated once)")
     synth_preset = Knob(str, "default", "synthetic benchmark preset when no --data-root is given",
                         choices=("ci", "default", "benchmark", "regime"))
-    synth_scenes = Knob(int, 0, "train scenes the synthetic benchmark generates (0: the preset's)", min=0, max=100)
+    synth_scenes = Knob(int, 0, "train scenes the synthetic benchmark generates (0: the preset's)", min=0, max=100,
+                        neutral=0)
     synth_views = Knob(int, 0, "camera views (frames) per synthetic scene (0: the preset's); more views, more local "
-                       "steps per epoch", min=0)
+                       "steps per epoch", min=0, neutral=0)
     scenes_per_client = Knob(int, 0, "train scenes per client (0: all train scenes split evenly)", min=0)
     partition = Knob(str, "iid", "client partition: iid, family (non-IID by object family) or objects (each robot "
                      "mostly its own objects, Dirichlet --alpha)", choices=("iid", "family", "objects"))
     alpha = Knob(float, 0.3, "Dirichlet concentration over objects for --partition objects (> 0; small: robots with "
-                 "their own objects, large: towards iid)")
+                 "their own objects, large: towards iid)", neutral=0.3)
     camera = Knob(str, layout.DEFAULT_CAMERA, "camera", choices=layout.CAMERAS)
     num_points = Knob(int, 0, "points sampled per frame (0: the model's)", min=0)
     top_k = Knob(int, 50, "grasps per frame scored by AP (GraspNet 50; the paper 10)", min=1)
