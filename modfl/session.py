@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import itertools
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -397,18 +398,28 @@ def identity(config: Mapping[str, Any]) -> dict:
 
 
 def identity_hashes(config: Mapping[str, Any]) -> tuple[str, ...]:
-    """The run's identity hash, then the one a run of this config made before its newer parameters existed carries:
-    the identity without every parameter that sits at its `neutral` value (docs/architecture.md, "Resume"). So a run
-    started by an older modfl resumes after an upgrade, and an edit of any parameter is still refused."""
+    """The run's identity hash, then those a run of this config carries when an older modfl started it: the identity
+    without some of the parameters that sit at their `neutral` value — any subset, since each modfl version added
+    its own (docs/architecture.md, "Determinism and resume"). So a run started by an older modfl resumes after an
+    upgrade, and an edit of any parameter is still refused: an edited parameter is off its neutral value on one side."""
     full = identity(config)
     declared = {"run": RUN_PARAMS, **plugin_params(config["strategy"]["name"], config["model"]["name"])}
-    older = {sec: ({k: v for k, v in table.items() if not _at_neutral(declared.get(sec, ()), k, v)}
-                   if sec in ("run", "model", "strategy", "task") else table)
-             for sec, table in full.items()}
+    neutral = [(sec, k) for sec in ("run", "model", "strategy", "task") for k, v in full.get(sec, {}).items()
+               if _at_neutral(declared.get(sec, ()), k, v)]
+    if len(neutral) > MAX_NEUTRAL:     # 2^k hashes: beyond this many, only all-or-nothing and one at a time
+        subsets = [[x] for x in neutral] + [neutral]
+    else:
+        subsets = [list(c) for n in range(1, len(neutral) + 1) for c in itertools.combinations(neutral, n)]
     hashes = [config_hash(full)]
-    if older != full:
+    for subset in subsets:
+        older = {sec: dict(table) for sec, table in full.items()}
+        for sec, k in subset:
+            del older[sec][k]
         hashes.append(config_hash(older))
     return tuple(hashes)
+
+
+MAX_NEUTRAL = 10
 
 
 def _at_neutral(params: Sequence[Param], key: str, value: Any) -> bool:

@@ -265,6 +265,21 @@ def test_train_over_filedrop_with_codecs_equals_memory_and_bills_the_files(strat
         assert mine.keys() == mem.keys() and all(torch.equal(mine[k], mem[k]) for k in mem)
 
 
+@pytest.mark.parametrize("strategy", ["fedavg", "adaptive"])
+def test_client_sampling_over_filedrop_equals_memory_bitwise(strategy, tmp_path, memory_run):
+    """--clients-per-round 1 of 2: each phase's work names its one sampled robot, the other sits it out, and the run
+    is the memory run's (same cohorts, model and ledger)."""
+    flags = ("--clients-per-round", "1")
+    res = modfl("train", *TOY, *STRATEGIES[strategy], *flags, "--transport", "filedrop", "--poll-s", "0.05",
+                "--out", tmp_path, "--json")
+    run = Path(json.loads(ok(res))["run_dir"])
+    assert_same_run(run, memory_run(strategy, *flags))
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    cohorts = [ln["participants"] for ln in lines if ln["type"] == "phase"]
+    assert cohorts and all(len(c) == 1 for c in cohorts)
+    assert list_quarantine(DropLayout(run / "drop")) == []
+
+
 def _drive(fed: DropFed, before_client=None, rounds: int = 12) -> str:
     """Serve and step every robot until the federation finishes; `before_client(name)` runs before each robot step
     (returns False to skip the ordinary step). Returns the server's last output."""

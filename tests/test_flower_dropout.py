@@ -182,3 +182,32 @@ def test_a_deployed_serverapp_killed_mid_run_resumes_with_the_same_command_and_e
     from safetensors.torch import load_file
     final = load_file(str(run_dir / "final.safetensors"))
     assert all(torch.equal(final[k], mem.federation.global_state[k]) for k in mem.federation.global_state)
+
+
+@pytest.mark.parametrize("strategy,extra", [("fedavg", {}), ("adaptive", {"zeta": 2})])
+def test_client_sampling_over_flower_sends_work_to_the_sampled_nodes_only_and_equals_memory(tmp_path, strategy, extra):
+    """--clients-per-round 2 of 4 on a deployment: each phase's train messages go to the two sampled nodes only, and
+    the run (model, ledger) is the memory run's."""
+    cfg = _config(strategy, clients=4, rounds=2, clients_per_round=2, **extra)
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+
+    class Counting(FakeGrid):
+        def __init__(self, n):
+            super().__init__(n)
+            self.trained: dict[str, set] = {}
+
+        def push_messages(self, messages):
+            messages = list(messages)
+            for m in messages:
+                if m.metadata.message_type == wire.TRAIN:
+                    self.trained.setdefault(m.metadata.group_id, set()).add(m.metadata.dst_node_id - FIRST)
+            return super().push_messages(messages)
+
+    grid = Counting(4)
+    fl = _run(cfg, tmp_path, grid)
+    cohorts = [ln["participants"] for ln in mem.federation.metrics_lines if ln.get("type") == "phase"]
+    assert [sorted(grid.trained[g]) for g in sorted(grid.trained)] == cohorts
+    assert all(torch.equal(fl.federation.global_state[k], mem.federation.global_state[k])
+               for k in mem.federation.global_state)
+    assert fl.federation.ledger.rows == mem.federation.ledger.rows

@@ -195,6 +195,9 @@ class Federation:
                 "wall_s": time.perf_counter() - t0,
                 "compute_s": sum(m.get("seconds", 0.0) for m in result.client_metrics.values()),
             }
+            if len(result.participants) < len(self.client_ids):
+                # a sampled phase, or one closed at a deadline: who took part (every client otherwise, not written)
+                line["participants"] = list(result.participants)
             if result.aggregate:
                 line["aggregate"] = result.aggregate      # a rule other than the mean: who was clipped / selected
             if self.privacy is not None:

@@ -53,7 +53,7 @@ class Adaptive(TwoPhase):
         return f"a{self.zeta}"
 
     def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
-        return zeta_cost_bounds(ctx, self.zeta)
+        return zeta_cost_bounds(ctx, self.zeta, self.cohort_size(ctx))
 
 
 def parse_label(label: str) -> dict | None:

@@ -37,8 +37,9 @@ class StaticModules(TwoPhase):
 
     def estimate_cost(self, ctx: StrategyContext) -> CostEstimate:
         chosen = ctx.partition.resolve(self.modules)
-        c = two_phase_cost(ctx, modules_bytes(ctx, chosen))
-        return CostEstimate(c, c, True, "2nR(|w|+|w[M~]|)+n|w|")
+        m = self.cohort_size(ctx)
+        c = two_phase_cost(ctx, modules_bytes(ctx, chosen), m)
+        return CostEstimate(c, c, True, "Rm(3|w|+|w[M~]|)" if m < ctx.num_clients else "2nR(|w|+|w[M~]|)+n|w|")
 
 
 def parse_label(label: str) -> dict | None:

@@ -9,6 +9,8 @@ Round r:
                    w^{r+1}[M~^r] = w^{r+1/2}[M~^r] + sum_c k_c dw_c[M~^r]; finally only w^{r+1}[M~^r] goes down, and
                    clients rebuild w^{r+1} from w^{r+1/2} and that part.
 Only round 0's first phase sends the full w^0 down. Bytes: C = 2nR(|w| + |w[M~]|) + n|w| (|w[M~]| per round).
+With `--clients-per-round m` < n each phase draws its own m clients (strategies/sampling.py): phase "full" sends them
+w^r, phase "partial" w^{r+1/2}, and nothing is broadcast: C = Rm(3|w| + |w[M~]|).
 """
 
 from __future__ import annotations
@@ -18,9 +20,10 @@ from typing import Mapping, Sequence
 
 from modfl.core.params import Knob
 from modfl.core.strategy import Phase, PhaseResult, Strategy, StrategyContext
+from modfl.strategies.sampling import ClientSampling
 
 
-class TwoPhase(Strategy):
+class TwoPhase(ClientSampling, Strategy):
     """Subclasses implement `select` and declare their own knobs as class attributes (see `modfl.core.params.Knob`);
     `tau1`/`tau2` and `similarity_buffers` are inherited."""
 
@@ -38,6 +41,7 @@ class TwoPhase(Strategy):
         super().setup(ctx)
         self.tau1 = self.tau1 or ctx.local_epochs
         self.tau2 = self.tau2 or ctx.local_epochs
+        self.check_sampling(ctx)
 
     @abstractmethod
     def select(self, r: int, similarity: Mapping[str, float]) -> tuple[str, ...]:
@@ -45,16 +49,20 @@ class TwoPhase(Strategy):
 
     def begin_round(self, r: int) -> Phase:
         mods = self.ctx.modules
-        return Phase("full", train=mods, upload=mods, download=mods if r == 0 else (), local_epochs=self.tau1,
-                     similarity=True, similarity_buffers=self.similarity_buffers)
+        sampled = self.sampling(self.ctx)
+        return Phase("full", train=mods, upload=mods, download=mods if r == 0 or sampled else (),
+                     local_epochs=self.tau1, similarity=True, similarity_buffers=self.similarity_buffers,
+                     clients=self.cohort(self.ctx, r, "full"))
 
     def end_phase(self, r: int, phase: Phase, result: PhaseResult) -> Phase | None:
         if phase.name != "full":
             return None
         chosen = self.select(r, result.similarity)
         self.history.append({"round": r, "similarity": dict(result.similarity), "selected": list(chosen)})
+        # with sampling the next round's cohort downloads the whole model, so nothing is broadcast
         return Phase("partial", train=chosen, upload=chosen, download=self.ctx.modules, local_epochs=self.tau2,
-                     broadcast_after=chosen)
+                     broadcast_after=() if self.sampling(self.ctx) else chosen,
+                     clients=self.cohort(self.ctx, r, "partial"))
 
     def state_dict(self) -> dict:
         return {"history": self.history}
@@ -63,15 +71,16 @@ class TwoPhase(Strategy):
         self.history = list(state.get("history", []))
 
 
-def two_phase_cost(ctx: StrategyContext, selected_bytes: int | Sequence[int]) -> int:
+def two_phase_cost(ctx: StrategyContext, selected_bytes: int | Sequence[int], sampled: int | None = None) -> int:
     """C = 2nR(|w| + |w[M~]|) + n|w| for a fixed selection of `selected_bytes` bytes, or, given one size per round
-    (a selection that changes every round), C = 2n sum_r (|w| + |w[M~^r]|) + n|w|."""
+    (a selection that changes every round), C = 2n sum_r (|w| + |w[M~^r]|) + n|w|. `sampled` m < n (client sampling
+    per phase): C = m sum_r (3|w| + |w[M~^r]|)."""
     n, w, R = ctx.num_clients, ctx.model_bytes, ctx.rounds
-    if isinstance(selected_bytes, int):
-        return 2 * n * R * (w + selected_bytes) + n * w
-    sizes = list(selected_bytes)
+    sizes = [selected_bytes] * R if isinstance(selected_bytes, int) else list(selected_bytes)
     if len(sizes) != R:
         raise ValueError(f"two_phase_cost: {len(sizes)} per-round sizes given for {R} rounds")
+    if sampled is not None and sampled < n:
+        return sampled * (3 * R * w + sum(sizes))
     return 2 * n * (R * w + sum(sizes)) + n * w
 
 
@@ -83,11 +92,13 @@ def zeta_subset_bytes(ctx: StrategyContext, zeta: int) -> tuple[int, int]:
     return sum(sizes[:z]), sum(sizes[len(sizes) - z:])
 
 
-def zeta_cost_bounds(ctx: StrategyContext, zeta: int):
-    """The cost bound of a two-phase method whose phase 2 trains some zeta modules chosen per round."""
+def zeta_cost_bounds(ctx: StrategyContext, zeta: int, sampled: int | None = None):
+    """The cost bound of a two-phase method whose phase 2 trains some zeta modules chosen per round (`sampled`: the
+    cohort size m of client sampling, if any)."""
     from modfl.core.strategy import CostEstimate
     lo_b, hi_b = zeta_subset_bytes(ctx, zeta)
-    lo, hi = two_phase_cost(ctx, lo_b), two_phase_cost(ctx, hi_b)
-    return CostEstimate(lo, hi, lo == hi, "2nR(|w|+|w[M~]|)+n|w|",
+    lo, hi = two_phase_cost(ctx, lo_b, sampled), two_phase_cost(ctx, hi_b, sampled)
+    formula = "Rm(3|w|+|w[M~]|)" if sampled is not None and sampled < ctx.num_clients else "2nR(|w|+|w[M~]|)+n|w|"
+    return CostEstimate(lo, hi, lo == hi, formula,
                         note="M~ is chosen each round, so the cost lies between the smallest and the largest "
                              "zeta-module subset (zeta = the method's number)")
