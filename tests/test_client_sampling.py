@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from modfl.core.statedict import states_equal
 from modfl.core.transport import PhaseWork
@@ -134,3 +135,25 @@ def test_a_sampled_run_resumed_mid_way_ends_as_the_uninterrupted_run(capsys, tmp
     a, b = load_file(str(Path(cut) / "final.safetensors")), load_file(str(Path(whole) / "final.safetensors"))
     assert a.keys() == b.keys() and all(a[k].equal(b[k]) for k in a)
     assert (Path(cut) / "ledger.csv").read_text() == (Path(whole) / "ledger.csv").read_text()
+
+
+@pytest.mark.parametrize("strategy,extra", [("fedavg", {}), ("adaptive", {"zeta": 2})])
+def test_sampling_with_codecs_both_ways_every_participant_starts_from_the_servers_model(strategy, extra):
+    """Clients that sat out hold no current mirror, so the coded downlink sends them values (core/coding.py); every
+    participant still starts each phase bitwise from the server's model, and the ledger is what was predicted."""
+    asm = toy_federation(strategy, clients=4, rounds=4, extra={**extra, "clients_per_round": 2},
+                         codec="topk:0.1", down_codec="int8:stochastic")
+    fed, checks = asm.federation, []
+    for node in asm.transport.runners.values():
+        def receive(tensors, node=node, orig=node.receive):
+            orig(tensors)
+            if tensors:     # (the empty end-of-phase broadcast: nothing is broadcast with sampling)
+                checks.append(all(torch.equal(node.state[k], fed.global_state[k]) for k in fed.key_module))
+        node.receive = receive
+    predicted = []
+    real = fed.phase_bytes
+    fed.phase_bytes = lambda plan: predicted.append(real(plan)) or predicted[-1]
+    fed.run()
+    phases = [ln for ln in fed.metrics_lines if ln["type"] == "phase"]
+    assert len(checks) == sum(len(ln["participants"]) for ln in phases) and all(checks)
+    assert [ln["bytes_up"] + ln["bytes_down"] for ln in phases] == predicted
