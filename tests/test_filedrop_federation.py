@@ -656,6 +656,32 @@ def test_deadline_closes_with_the_quorum_replays_the_same_and_ignores_late_updat
     assert status.count("closed at deadline") == 2 and "absent" in status
 
 
+def test_deadline_closures_with_codecs_both_ways_a_robot_that_comes_back_holds_the_final_model_and_mirror(tmp_path):
+    """Top-k with error feedback up and a stochastic int8 downlink: c1 misses both rounds (each closes at its deadline
+    with c0 alone); when it comes back it catches up on the coded broadcasts and ends with the federation's final
+    model and a mirror equal to it, bitwise (the coded downlink's promise, core/coding.py)."""
+    fed = DropFed(tmp_path, flags=("--codec", "topk:0.1", "--down-codec", "int8:stochastic"))
+    old = time.time() - 3600
+    for r in range(2):
+        ok(fed.serve())
+        ok(fed.client("c0"))
+        os.utime(fed.layout.work_path(r, 0), (old, old))      # an hour "passes" since the work went out
+        out = ok(fed.serve("--deadline", "600", "--quorum", "1"))
+    assert "federation finished" in out
+    for r in range(2):
+        closure = json.loads((fed.home / "state" / "closures" / f"r{r:04d}-p0.json").read_text())
+        assert closure["participants"] == ["c0"] and closure["absent"] == ["c1"]
+    out = ok(fed.client("c1"))
+    assert "caught up on 2 phase(s) closed without it" in out, out
+    from modfl.core.rundir import load_tensors
+    state, _ = load_tensors(fed.home / "bundles" / "c1" / "state" / "client_state.safetensors")
+    final = tensors(fed.run / "final.safetensors")
+    floats = [k for k, v in final.items() if v.is_floating_point()]
+    assert floats and all(torch.equal(state[k], final[k]) for k in floats)
+    assert all(torch.equal(state[f"codec/mirror/{k}"], final[k]) for k in floats)
+    assert list_quarantine(fed.layout) == []
+
+
 def test_iso_over_modfl_drop_asks_for_the_models_and_equals_memory(tmp_path, memory_run):
     fed = DropFed(tmp_path, strategy="iso")
     for r in range(2):

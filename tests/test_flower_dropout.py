@@ -211,3 +211,36 @@ def test_client_sampling_over_flower_sends_work_to_the_sampled_nodes_only_and_eq
     assert all(torch.equal(fl.federation.global_state[k], mem.federation.global_state[k])
                for k in mem.federation.global_state)
     assert fl.federation.ledger.rows == mem.federation.ledger.rows
+
+
+@pytest.mark.parametrize("strategy,extra", [("fedavg", {}), ("adaptive", {"zeta": 2})])
+def test_with_codecs_both_ways_a_late_node_catches_up_exactly_and_is_used_again(tmp_path, strategy, extra):
+    """Client 2 answers round 0 only after its phase closed. With top-k (error feedback) up and a stochastic int8
+    downlink, its late reply is still never counted, it gets what it missed with its next message, and at the end
+    every node's model and mirror are the server's model bitwise (the coded downlink's promise, core/coding.py)."""
+    cfg = resolve_config({"strategy": strategy, "model": "toy", "clients": 3, "rounds": 3, "seed": 1, "eval_every": 0,
+                          "threads": 1, "codec": "topk:0.1", "down_codec": "int8:stochastic"},
+                         {"samples_per_client": 24, **extra}, None)
+
+    class Late(FakeGrid):
+        def push_messages(self, messages):
+            messages = list(messages)
+            groups = {m.metadata.group_id for m in messages}
+            if "r0p0" in groups:
+                self.hold.add(FIRST + 2)
+            elif "r1p0" in groups:
+                self.release(FIRST + 2)
+            return super().push_messages(messages)
+
+    fl = Assembled(with_transport(cfg, "flower-deployment", poll_s=0.01, deadline_s=0.05, quorum=2), tmp_path,
+                   link=Late(3))
+    fl.federation.run()
+    states = fl.transport.client_states()
+    fl.transport.close()
+    ups = [(r["round"], r["client"]) for r in _ledger(tmp_path) if r["direction"] == "up"]
+    assert sorted({c for rnd, c in ups if rnd == "0"}) == ["0", "1"] and ("2", "2") in ups
+    g = fl.federation.global_state
+    for cid, st in states.items():
+        for k in fl.federation.key_module:
+            assert torch.equal(st[k], g[k]), (cid, k)
+            assert torch.equal(st[f"codec/mirror/{k}"], g[k]), (cid, k)
