@@ -244,3 +244,45 @@ def test_with_codecs_both_ways_a_late_node_catches_up_exactly_and_is_used_again(
         for k in fl.federation.key_module:
             assert torch.equal(st[k], g[k]), (cid, k)
             assert torch.equal(st[f"codec/mirror/{k}"], g[k]), (cid, k)
+
+
+class _Poisoned(FakeGrid):
+    """Client 2's node answers round 0's train message with an update holding a NaN (or `how`: a foreign key)."""
+
+    def __init__(self, n, how="nan"):
+        super().__init__(n)
+        self.how = how
+
+    def _answer(self, m):
+        reply = super()._answer(m)
+        if (m.metadata.dst_node_id == FIRST + 2 and m.metadata.group_id == "r0p0" and reply.content is not None
+                and m.metadata.message_type == wire.TRAIN):
+            upd = wire.from_record(reply.content["update"])
+            if self.how == "nan":
+                k = sorted(upd)[0]
+                upd[k] = upd[k].clone().fill_(float("nan"))
+            else:
+                upd["stray.weight"] = torch.zeros(2)
+            reply.content["update"] = wire.to_record(upd)
+        return reply
+
+
+@pytest.mark.parametrize("how,why", [("nan", "holds NaN or Inf"), ("key", "wrong keys")])
+def test_an_unusable_update_leaves_its_node_out_of_the_phase_with_a_quorum_and_fails_in_one_line_without(
+        tmp_path, how, why):
+    cfg = _config(rounds=2)
+    fl = _run(cfg, tmp_path, _Poisoned(3, how), deadline_s=30, quorum=2)
+    assert fl.federation.state.next_round == 2
+    closure = json.loads((tmp_path / CLOSURES_DIR / "r0000-p0.json").read_text())
+    assert closure["participants"] == [0, 1] and closure["absent"] == [2] and why in closure["rejected"]["2"]
+    rows = _ledger(tmp_path)
+    assert {r["client"] for r in rows if r["direction"] == "up" and r["round"] == "0"} == {"0", "1"}
+    assert {r["client"] for r in rows if r["direction"] == "up" and r["round"] == "1"} == {"0", "1", "2"}
+    # without deadline-s (or short of the quorum) the run stops in one line naming the node and the reason
+    for opts in ({}, {"deadline_s": 30, "quorum": 3}):
+        with pytest.raises(UserError) as e:
+            d = tmp_path / f"no-{len(opts)}"
+            d.mkdir()
+            _run(cfg, d, _Poisoned(3, how), **opts)
+        msg = str(e.value)
+        assert "\n" not in msg and f"client 2 (Flower node {FIRST + 2})" in msg and why in msg, msg

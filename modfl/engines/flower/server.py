@@ -30,7 +30,9 @@ from flwr.app import Message  # noqa: E402
 from flwr.serverapp import Grid  # noqa: E402
 
 from modfl.core.closing import Closing, Closures  # noqa: E402
+from modfl.core.codec import CodecError  # noqa: E402
 from modfl.core.coding import split_codec_state  # noqa: E402
+from modfl.core.screening import non_finite, too_large_to_average  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply, Transport  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
 from modfl.engines.flower.client_app import config_hash  # noqa: E402
@@ -268,17 +270,64 @@ class FlowerTransport(Transport):
             wanted, absent = closed
         contents = {cid: self._content(wire.TRAIN, cid, download=work.download, work=work) for cid in wanted}
         got = self._exchange(wire.TRAIN, contents, r, pi, None if closed is not None else self.closing)
-        if closed is None and self._absent:
+        replies, rejected = self._screen(got, work)
+        if rejected:
+            self._leave_out(r, pi, rejected, replies, replay=closed is not None)
+        late = tuple(self._absent)
+        if closed is None and (late or rejected):
             if self.closures is not None:
-                self.closures.record(r, pi, sorted(got), self._absent)
-            print(f"[modfl] round {r} phase {pi}: deadline reached, closing with {len(got)} of {len(wanted)} "
-                  f"(absent: {', '.join(map(str, self._absent))}; their late replies are ignored)", flush=True)
-        self._absent = tuple(sorted(set(absent) | set(self._absent)))
+                self.closures.record(r, pi, sorted(replies), sorted(set(late) | set(rejected)),
+                                     **({"rejected": {str(c): why for c, why in sorted(rejected.items())}}
+                                        if rejected else {}))
+            if late:
+                print(f"[modfl] round {r} phase {pi}: deadline reached, closing with {len(got)} of {len(wanted)} "
+                      f"(absent: {', '.join(map(str, late))}; their late replies are ignored)", flush=True)
+        self._absent = tuple(sorted(set(absent) | set(late) | set(rejected)))
+        for cid in sorted(replies):
+            yield replies[cid]
+
+    def _screen(self, got: Mapping[int, object], work: PhaseWork) -> tuple[dict[int, Reply], dict[int, str]]:
+        """({client: reply} the server can use, {client: why not}): a reply whose update has the wrong layout, does
+        not decode, or holds NaN/Inf or values too large to average (core/screening.py) is refused here, before any
+        rule sees it, as the file drop quarantines such an update."""
         layout = work.upload_layout
         if layout is None:      # a PhaseWork made without one (a plugin's loop): the upload keys, any shape
             layout = {k: None for k in work.upload_keys}
+        replies: dict[int, Reply] = {}
+        rejected: dict[int, str] = {}
         for cid in sorted(got):
-            yield wire.parse_reply(got[cid], cid, layout)
+            try:
+                reply = wire.parse_reply(got[cid], cid, layout)
+                tensors = work.decode_upload(reply.update) if work.decode_upload is not None else reply.update
+            except (UserError, CodecError) as e:
+                rejected[cid] = str(e)
+                continue
+            except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
+                rejected[cid] = f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})"
+                continue
+            bad = non_finite(tensors)
+            big = too_large_to_average(tensors) if bad is None else None
+            if bad is not None or big is not None:
+                rejected[cid] = (f"tensor {bad!r} holds NaN or Inf" if bad is not None else
+                                 f"tensor {big!r} has values too large to average")
+                continue
+            replies[cid] = reply
+        return replies, rejected
+
+    def _leave_out(self, r: int, pi: int, rejected: Mapping[int, str], replies: Mapping[int, Reply],
+                   replay: bool) -> None:
+        """Close the phase without the refused replies when the deployment allows closing without some nodes
+        (deadline-s, with the quorum met by the usable ones); otherwise fail the run in one line naming them."""
+        who = "; ".join(f"client {c} (Flower node {self.node_of[c]}): {why}" for c, why in sorted(rejected.items()))
+        closes = self.closing is not None and self.closing.deadline_s is not None
+        need = (self.closing.quorum or 1) if closes else None
+        if replay or need is None or len(replies) < need:
+            hint = ("give deadline-s and quorum to close phases without such a node" if need is None else
+                    f"only {len(replies)} usable replies, quorum {need}")
+            raise UserError(f"round {r} phase {pi}: refused the update of {who} ({hint}); check that node's modfl "
+                            "version and data")
+        print(f"[modfl] round {r} phase {pi}: refused the update of {who}; closing with the {len(replies)} others "
+              "(recorded in the closure)", flush=True)
 
     def broadcast(self, clients: Sequence[int], tensors: Mapping[str, torch.Tensor]) -> None:
         if not tensors:

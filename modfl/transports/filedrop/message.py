@@ -34,6 +34,9 @@ import blake3
 import torch
 from json.encoder import encode_basestring_ascii as _enc_str
 
+# re-exported: the drop's client and server, and tests, take them from here
+from modfl.core.screening import SQ_NORM_LIMIT, non_finite, too_large_to_average  # noqa: F401
+from modfl.core.screening import all_finite as _all_finite
 from modfl.errors import UserError
 from modfl.transports.filedrop import keys as _keys
 from modfl.transports.filedrop.atomic import atomic_write, is_temp_name
@@ -523,45 +526,6 @@ def _dtype_runs(entries, offsets) -> dict[str, tuple[int, int]]:
             lo, hi = runs.get(dt, (b, e))
             runs[dt] = (min(lo, b), max(hi, e))
     return runs
-
-
-def _all_finite(t: torch.Tensor) -> bool:
-    # A NaN or Inf anywhere makes the sum NaN or Inf whatever the order of additions, so a finite sum proves every value
-    # finite in one reduction without a temporary; only a non-finite sum (a bad value, or an overflow of large finite
-    # values) pays for the exact element-wise test. About 20x cheaper than isfinite().all() on a 12.8 MB update.
-    return math.isfinite(float(t.sum())) or bool(torch.isfinite(t).all())
-
-
-def non_finite(tensors: Mapping[str, torch.Tensor]) -> str | None:
-    """The name of the first floating tensor (in name order) holding a NaN or Inf, else None: what `open_message`
-    refuses, for a sender to check before it signs and publishes."""
-    for n in sorted(tensors):
-        t = tensors[n].detach()
-        if t.is_floating_point() and t.numel() and not _all_finite(t.reshape(-1)):
-            return n
-    return None
-
-
-# The federation's accumulator refuses a tensor whose squared norm exceeds float32's range (core/accumulator.py), and
-# a refusal there stops the server. What would come close is refused before (a margin of 4 in the square): an enrolled
-# client's finite but enormous update is quarantined with its reason, and never stops the federation.
-SQ_NORM_LIMIT = float(torch.finfo(torch.float32).max) / 4
-
-
-def too_large_to_average(tensors: Mapping[str, torch.Tensor]) -> str | None:
-    """The name of the first floating tensor (in name order) whose squared norm exceeds `SQ_NORM_LIMIT`, else None.
-    One min/max reduction per tensor; only a tensor whose largest value could reach the limit pays for its norm."""
-    for n in sorted(tensors):
-        t = tensors[n].detach().reshape(-1)
-        if not t.is_floating_point() or not t.numel():
-            continue
-        lo, hi = torch.aminmax(t)
-        m = max(abs(float(lo)), abs(float(hi)))
-        if m * m * t.numel() <= SQ_NORM_LIMIT:
-            continue
-        if not float(torch.linalg.vector_norm(t, dtype=torch.float64)) ** 2 <= SQ_NORM_LIMIT:
-            return n
-    return None
 
 
 def open_message(path: Path, verify_key: _keys.Ed25519PublicKey, expect: Mapping[str, Any],
