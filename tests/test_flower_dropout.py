@@ -286,3 +286,31 @@ def test_an_unusable_update_leaves_its_node_out_of_the_phase_with_a_quorum_and_f
             _run(cfg, d, _Poisoned(3, how), **opts)
         msg = str(e.value)
         assert "\n" not in msg and f"client 2 (Flower node {FIRST + 2})" in msg and why in msg, msg
+
+
+@pytest.mark.parametrize("codec", [None, "int8"])
+def test_a_node_that_never_got_phase_2s_message_ends_holding_the_global_model(tmp_path, codec):
+    """Client 2's node never sees round 0's partial-phase message (w^{1/2} down, M~ trained), so phase 2 closes at its
+    deadline without it; the broadcasts it gets later carry only M~. It must still end with the server's model in
+    every module, with or without a coded downlink."""
+    flags = {"strategy": "adaptive", "model": "toy", "clients": 3, "rounds": 3, "seed": 1, "eval_every": 0,
+             "threads": 1, **({"codec": codec, "down_codec": codec} if codec else {})}
+    cfg = resolve_config(flags, {"samples_per_client": 24, "zeta": 2}, None)
+
+    class Skip(FakeGrid):
+        def push_messages(self, messages):
+            messages = list(messages)
+            if any(m.metadata.group_id == "r0p1" for m in messages):
+                self.silent.add(FIRST + 2)
+            else:
+                self.silent.discard(FIRST + 2)
+            return super().push_messages(messages)
+
+    fl = Assembled(with_transport(cfg, "flower-deployment", poll_s=0.01, deadline_s=0.05, quorum=2), tmp_path,
+                   link=Skip(3))
+    fl.federation.run()
+    states = fl.transport.client_states()
+    fl.transport.close()
+    assert [p.name for p in (tmp_path / CLOSURES_DIR).glob("*.json")] == ["r0000-p1.json"]
+    g = fl.federation.global_state
+    assert all(torch.equal(st[k], g[k]) for st in states.values() for k in fl.federation.key_module)
