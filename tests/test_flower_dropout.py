@@ -52,6 +52,19 @@ class _Quiet(FakeGrid):
         return super().push_messages(messages)
 
 
+class _Late(FakeGrid):
+    """Client 2 answers round 0's work only after that phase closed."""
+
+    def push_messages(self, messages):
+        messages = list(messages)
+        groups = {m.metadata.group_id for m in messages}
+        if "r0p0" in groups:
+            self.hold.add(FIRST + 2)
+        elif "r1p0" in groups:
+            self.release(FIRST + 2)       # its round-0 reply arrives now, late
+        return super().push_messages(messages)
+
+
 def test_a_node_that_never_answers_leaves_the_phase_closing_at_its_deadline_with_a_quorum(tmp_path):
     cfg = _config(rounds=2)
     fl = _run(cfg, tmp_path, _Quiet(3, 2), deadline_s=0.05, quorum=2)
@@ -82,18 +95,7 @@ def test_without_a_quorum_the_phase_waits_and_the_timeout_names_the_node_phase_a
 def test_a_late_reply_is_ignored_and_the_late_node_is_used_again_from_the_next_phase(tmp_path):
     cfg = _config(rounds=3)
 
-    class Late(FakeGrid):
-        """Client 2 answers round 0's work only after that phase closed."""
-        def push_messages(self, messages):
-            messages = list(messages)
-            groups = {m.metadata.group_id for m in messages}
-            if "r0p0" in groups:
-                self.hold.add(FIRST + 2)
-            elif "r1p0" in groups:
-                self.release(FIRST + 2)       # its round-0 reply arrives now, late
-            return super().push_messages(messages)
-
-    fl = _run(cfg, tmp_path, Late(3), deadline_s=0.05, quorum=2)
+    fl = _run(cfg, tmp_path, _Late(3), deadline_s=0.05, quorum=2)
     assert fl.federation.state.next_round == 3
     ups = [(r["round"], r["client"]) for r in _ledger(tmp_path) if r["direction"] == "up"]
     # round 0 without client 2; its late reply counted nowhere; rounds 1 and 2 with it, once per round
@@ -222,18 +224,8 @@ def test_with_codecs_both_ways_a_late_node_catches_up_exactly_and_is_used_again(
                           "threads": 1, "codec": "topk:0.1", "down_codec": "int8:stochastic"},
                          {"samples_per_client": 24, **extra}, None)
 
-    class Late(FakeGrid):
-        def push_messages(self, messages):
-            messages = list(messages)
-            groups = {m.metadata.group_id for m in messages}
-            if "r0p0" in groups:
-                self.hold.add(FIRST + 2)
-            elif "r1p0" in groups:
-                self.release(FIRST + 2)
-            return super().push_messages(messages)
-
     fl = Assembled(with_transport(cfg, "flower-deployment", poll_s=0.01, deadline_s=0.05, quorum=2), tmp_path,
-                   link=Late(3))
+                   link=_Late(3))
     fl.federation.run()
     states = fl.transport.client_states()
     fl.transport.close()
