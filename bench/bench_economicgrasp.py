@@ -2,6 +2,10 @@
 sparse convolution against a dense conv3d baseline on the same voxels.
 
     OMP_NUM_THREADS=2 .venv/bin/python bench/bench_economicgrasp.py [--presets tiny,paper,official] [--threads 2]
+        [--kernels new|old|old,new]
+
+`--kernels old,new` runs every preset twice, with the pre-issue-25 kernels (`bench/kernel_switch.py`) and the current
+ones, each in its own child: the peak RSS of each is then its own (issue 25: "peak memory not above today's").
 
 Each preset runs in its own child process so its peak RSS is its own. Scenes are `synthetic_sample` clouds with a
 0.6 x 0.5 m table, which at 20000 points gives ~11k voxels of 5 mm (about a GraspNet-1B frame); the tiny preset uses its
@@ -42,8 +46,12 @@ def timed(fn, iters: int) -> float:
     return statistics.median(out)
 
 
-def child(preset: str, iters: int, threads: int) -> dict:
+def child(preset: str, iters: int, threads: int, kernels: str = "new") -> dict:
     torch.set_num_threads(threads)
+    if kernels == "old":
+        sys.path.insert(0, os.path.join(ROOT, "bench"))
+        import kernel_switch
+        kernel_switch.use_old()
     torch.manual_seed(0)
     model = build_model(preset)
     n = model.num_points
@@ -67,7 +75,7 @@ def child(preset: str, iters: int, threads: int) -> dict:
     params = sum(p.numel() for p in model.parameters())
     return dict(preset=preset, points=n, voxels=int(coords.shape[0]), seeds=model.num_seeds, params=params,
                 fwd_s=t_fwd, fwd_bwd_s=t_step, rss_model_mb=rss_built, rss_fwd_mb=rss_fwd, rss_peak_mb=rss,
-                iters=iters, threads=threads)
+                iters=iters, threads=threads, kernels=kernels)
 
 
 def conv_vs_dense(threads: int, iters: int) -> list[dict]:
@@ -112,15 +120,36 @@ def conv_vs_dense(threads: int, iters: int) -> list[dict]:
     return rows
 
 
+def kernel_rows(args) -> None:
+    """Each preset with each kernel set, one child each: times and peak RSS side by side."""
+    rows = []
+    for preset in args.presets.split(","):
+        for kernels in args.kernels.split(","):
+            out = subprocess.run([sys.executable, __file__, "--child", preset, "--iters", str(args.iters),
+                                  "--threads", str(args.threads), "--kernels", kernels],
+                                 capture_output=True, text=True, check=True)
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(f"## per scene, {args.threads} threads (B=1), each kernel set in its own process")
+    print("| preset | kernels | fwd (s) | fwd+bwd (s) | peak RSS after fwd (MB) | peak RSS (MB) |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['kernels']} | {r['fwd_s']:.3f} | {r['fwd_bwd_s']:.3f} | {r['rss_fwd_mb']:.0f} | "
+              f"{r['rss_peak_mb']:.0f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", default="tiny,paper,official")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=3, help="timed iterations (official uses at most 2)")
+    ap.add_argument("--kernels", default="new", help="new, old or old,new (each in its own child process)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(child(args.child, args.iters, args.threads)))
+        print(json.dumps(child(args.child, args.iters, args.threads, args.kernels)))
+        return
+    if args.kernels != "new":
+        kernel_rows(args)
         return
 
     results = []
