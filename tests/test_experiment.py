@@ -154,12 +154,15 @@ def test_classify_skip_resume_extend_restart_mismatch(tmp_path):
 
 
 def test_shipped_suites_parse_and_resolve(tmp_path):
-    for name in ("paper", "cpu"):
-        s = load_suite(ROOT / "suites" / f"{name}.toml")
-        runs = s.plan(tmp_path / name)
-        write_suite_files(s, tmp_path / name, runs)
+    shipped = sorted((ROOT / "suites").glob("*.toml"))
+    assert {"paper.toml", "cpu.toml", "codecs.toml"} <= {p.name for p in shipped}
+    for path in shipped:
+        s = load_suite(path)
+        runs = s.plan(tmp_path / path.stem)
+        write_suite_files(s, tmp_path / path.stem, runs)
         validate_configs(runs)
-        assert len(s.seeds) >= 3
+        # three seeds for a reported table; a selection suite picks on its own fresh seeds (2 are enough to pick)
+        assert len(s.seeds) >= (2 if path.stem.endswith("-select") else 3), path.name
     paper = load_suite(ROOT / "suites" / "paper.toml")
     assert paper.shared["run"]["clients"] == 20 and paper.shared["task"]["scenes_per_client"] == 5
     assert paper.shared["model"]["preset"] == "paper" and paper.shared["run"]["local_epochs"] == 1
