@@ -102,14 +102,17 @@ def _cost_privacy(dp: str | None, z: float, delta: float):
     return spec
 
 
-def _add_epsilon(rows: list[dict], privacy) -> None:
-    """Each row's epsilon at delta from its predicted releases, with the accountant a run uses."""
+def _add_epsilon(rows: list[dict], privacy, target: float | None = None) -> None:
+    """Each row's epsilon at delta from its predicted releases, with the accountant a run uses; with `target`, also
+    the noise multiplier that ends the run exactly within that epsilon."""
     if privacy is None:
         return
-    from modfl.privacy.accountant import epsilon
+    from modfl.privacy.accountant import epsilon, noise_for_epsilon
     for r in rows:
         if "dp_releases" in r:
             r["epsilon"] = epsilon(privacy.noise_multiplier, r["dp_releases"], privacy.delta)
+            if target is not None:
+                r["noise_for_target"] = noise_for_epsilon(target, r["dp_releases"], privacy.delta)
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -131,18 +134,24 @@ def cost(
                                      "architecture.md, Differential privacy)"),
     noise_multiplier: float = typer.Option(1.0, "--noise-multiplier", help="DP noise multiplier z"),
     delta: float = typer.Option(1e-5, "--delta", help="DP delta at which epsilon is predicted"),
+    target_epsilon: Optional[float] = typer.Option(None, "--target-epsilon", help="with --dp: also the noise "
+                                                   "multiplier z at which each method's whole run ends at this "
+                                                   "epsilon (for a suite's fixed z)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Dry run: communication cost of each method from the model's partition (bytes and GB = 1e9 bytes). Strategy
     options are accepted as in modfl train (e.g. --phi 3, --clients-per-round 5). With --codec / --down-codec the
     figures are the bytes the ledger will bill, by planning the run's phases (exact for fixed plans). With --dp the
-    run's Gaussian releases and epsilon at --delta are predicted too."""
+    run's Gaussian releases and epsilon at --delta are predicted too (and, with --target-epsilon, the z that reaches
+    it at the run's end)."""
     from modfl.reporting.cost import estimate_methods
+    if target_epsilon is not None and dp is None:
+        raise ConfigError("--target-epsilon needs --dp central or --dp local (the releases depend on the mode)")
     table = {k: v for k, v in (("up", codec), ("down", down_codec), ("policy", codec_policy)) if v}
     privacy = _cost_privacy(dp, noise_multiplier, delta)
     rows = estimate_methods(model, preset, clients, rounds, strategy, parse_extra(list(ctx.args)), seed,
                             codec=table or None, privacy=privacy)
-    _add_epsilon(rows, privacy)
+    _add_epsilon(rows, privacy, target_epsilon)
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
@@ -169,7 +178,9 @@ def cost(
     for r in rows if privacy is not None else ():
         if "epsilon" in r:
             out.print(escape(f"{r['method']}: {r['dp_releases']} Gaussian releases (--dp {privacy.mode}, z = "
-                             f"{privacy.noise_multiplier:g}): epsilon {r['epsilon']:.3f} at delta {privacy.delta:g}"),
+                             f"{privacy.noise_multiplier:g}): epsilon {r['epsilon']:.3f} at delta {privacy.delta:g}"
+                             + (f"; z = {r['noise_for_target']:.4f} ends it at epsilon {target_epsilon:g}"
+                                if "noise_for_target" in r else "")),
                       highlight=False)
 
 

@@ -188,3 +188,26 @@ def test_cost_predicts_the_runs_releases_and_epsilon(capsys):
     assert rows["a1"]["dp_releases"] == 9          # per round: full (update + S_m sums) and partial (update)
     code, out, err = main(capsys, "cost", "--model", "toy", "--rounds", "3", "--strategy", "t1", "--dp", "local")
     assert code == 0 and "3 Gaussian releases (--dp local" in out, err
+
+
+@pytest.mark.parametrize("target,k", [(8.0, 120), (32.0, 90), (1.0, 6)])
+def test_the_noise_for_a_target_epsilon_is_the_smallest_that_stays_within_it(target, k):
+    from modfl.privacy.accountant import noise_for_epsilon
+    z = noise_for_epsilon(target, k, 1e-5)
+    assert epsilon(z, k, 1e-5) <= target < epsilon(z * (1 - 2e-4), k, 1e-5)
+    with pytest.raises(ConfigError, match="must be > 0"):
+        noise_for_epsilon(0.0, k, 1e-5)
+
+
+def test_cost_gives_the_noise_multiplier_that_ends_a_run_at_the_target(capsys):
+    import json
+
+    from cliutil import main
+    code, out, err = main(capsys, "cost", "--model", "toy", "--clients", "4", "--rounds", "3", "--strategy", "t1",
+                          "--dp", "central", "--target-epsilon", "8", "--json")
+    assert code == 0, err
+    z = json.loads(out)[0]["noise_for_target"]
+    run = _run(rounds=3, dp="central", noise_multiplier=z, clip=0.05)
+    assert run.summary()["privacy"]["epsilon"] <= 8.0 < epsilon(z * 0.999, 6, 1e-5)
+    code, _, err = main(capsys, "cost", "--model", "toy", "--target-epsilon", "8")
+    assert code == 2 and "needs --dp central or --dp local" in err and "Traceback" not in err

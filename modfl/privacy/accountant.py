@@ -36,3 +36,23 @@ def epsilon(noise_multiplier: float, releases: int, delta: float) -> float:
     acc = dp.rdp.RdpAccountant()
     acc.compose(event)
     return float(acc.get_epsilon(delta))
+
+
+def noise_for_epsilon(target: float, releases: int, delta: float, tol: float = 1e-4) -> float:
+    """The smallest noise multiplier z (to `tol` relative) whose `releases` Gaussian(z) mechanisms stay within epsilon
+    `target` at `delta`: what `modfl cost --target-epsilon` prints, so a suite can fix z for a run of known length.
+    epsilon falls as z grows, so a bisection on z finds it."""
+    if target <= 0:
+        raise ConfigError(f"--target-epsilon must be > 0 (got {target:g})")
+    if releases <= 0:
+        return 0.0
+    lo, hi = 1e-3, 1.0
+    while epsilon(hi, releases, delta) > target:
+        lo, hi = hi, hi * 2
+        if hi > 1e6:
+            raise ConfigError(f"no noise multiplier up to 1e6 keeps {releases} releases within epsilon {target:g} "
+                              f"at delta {delta:g}")
+    while hi - lo > tol * hi:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if epsilon(mid, releases, delta) > target else (lo, mid)
+    return hi
