@@ -12,7 +12,8 @@ from typing import Any, Callable, Iterable, Optional
 import typer
 
 from modfl.core.params import Param
-from modfl.core.runparams import AGGREGATE_FLAG_PARAMS, CODEC_FLAG_PARAMS, PRIVACY_FLAG_PARAMS, RUN_PARAMS
+from modfl.core.runparams import (AGGREGATE_FLAG_PARAMS, ATTACK_FLAG_PARAMS, CODEC_FLAG_PARAMS, PRIVACY_FLAG_PARAMS,
+                                  RUN_PARAMS)
 from modfl.errors import ConfigError
 
 _PREFIX = "run__"       # generated keyword names; they never clash with a command's own parameters
@@ -34,10 +35,11 @@ def _help(p: Param) -> str:
 def run_options(exclude: Iterable[str] = ()) -> Callable:
     """Decorate a typer command with one `--flag` per run parameter (all but `exclude`); the command receives them
     as `run: dict` (name -> value, None where the flag was not given); the codec flags (`--codec`, `--down-codec`,
-    `--codec-policy`), `--aggregate` and the DP flags arrive there too and `session.resolve_config` puts them in
-    `[codec]`, `[aggregate]` and `[privacy]`."""
+    `--codec-policy`), `--aggregate`, the DP flags and `--attack`/`--attackers` arrive there too and
+    `session.resolve_config` puts them in `[codec]`, `[aggregate]`, `[privacy]` and `[attack]`."""
     excluded = set(exclude)
-    params = [p for p in (*RUN_PARAMS, *CODEC_FLAG_PARAMS, *AGGREGATE_FLAG_PARAMS, *PRIVACY_FLAG_PARAMS)
+    params = [p for p in (*RUN_PARAMS, *CODEC_FLAG_PARAMS, *AGGREGATE_FLAG_PARAMS, *PRIVACY_FLAG_PARAMS,
+                          *ATTACK_FLAG_PARAMS)
               if p.name not in excluded]
 
     def deco(fn: Callable) -> Callable:

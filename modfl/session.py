@@ -38,19 +38,20 @@ from modfl.core.codecspec import parse_codecs
 from modfl.core.federation import Federation
 from modfl.core.observer import Observer, Observers, RunEnd
 from modfl.core.locks import lock_dir, unlock_dir
-from modfl.core.nodes import build_task, knobs, make_node, run_codecs
+from modfl.core.nodes import attack_of as run_attack, build_task, knobs, make_node, run_codecs
 from modfl.core.params import NO_NEUTRAL, Param, check_file_types, resolve_params
 from modfl.core.plan import build_context, plan_phase
 from modfl.core.rundir import MAX_NAME, RunDir, config_hash, load_toml, read_json
 from modfl.core.privacy import Privacy, PrivacySpec
-from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, CODEC_FLAGS, CODEC_PARAMS, LOG_PARAMS, PRIVACY_FLAGS,
+from modfl.core.attack import parse_attack
+from modfl.core.runparams import (AGGREGATE_FLAGS, AGGREGATE_PARAMS, ATTACK_FLAGS, ATTACK_PARAMS, CODEC_FLAGS, CODEC_PARAMS, LOG_PARAMS, PRIVACY_FLAGS,
                                   PRIVACY_PARAMS, TABLE_FLAGS, DEFAULT_MODEL, DEFAULT_STRATEGY, RESUME_MUTABLE, RUN_PARAM, RUN_PARAMS,
                                   check_preset)
 from modfl.core.threads import apply_threads, choose_threads, usable_cpus
 from modfl.core.transport import TransportContext
 from modfl.errors import ConfigError, UserError
 
-SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate", "privacy", "log")
+SECTIONS = ("run", "model", "strategy", "task", "transport", "codec", "aggregate", "privacy", "attack", "log")
 # the observers every run has, before the ones [run] log names (the plot writer: a logger may upload its plots)
 BUILTIN_OBSERVERS = ("plots",)
 # keys of `flags` that name plugins rather than run parameters
@@ -119,7 +120,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
     trspec_file = plugins.load("transports", str(base["run"].get("transport") or RUN_PARAM["transport"].default))
     for sec, params in (("run", RUN_PARAMS), ("model", mspec.params), ("strategy", sspec.params),
                         ("task", tspec.params), ("transport", trspec_file.params), ("codec", CODEC_PARAMS),
-                        ("aggregate", AGGREGATE_PARAMS), ("privacy", PRIVACY_PARAMS)):
+                        ("aggregate", AGGREGATE_PARAMS), ("privacy", PRIVACY_PARAMS), ("attack", ATTACK_PARAMS)):
         check_file_types(params, base[sec], f"{where_file} [{sec}]")
     run_given = {**tspec.run_defaults, **base["run"]}
     run_given.update({k: flags[k] for k in RUN_PARAM if flags.get(k) is not None})
@@ -143,6 +144,7 @@ def resolve_config(flags: Mapping[str, Any], extra: Mapping[str, Any], config_fi
         "codec": resolve_codec(base["codec"], flags, where_file),
         "aggregate": resolve_aggregate(base["aggregate"], flags, where_file),
         "privacy": resolve_privacy(base["privacy"], flags, where_file),
+        "attack": resolve_attack(base["attack"], flags, where_file),
         "log": resolve_params(sections["log"], given["log"], f"{where_file} [log]"),
     }
     run_privacy(config)         # DP and the rule agree
@@ -208,6 +210,16 @@ def resolve_privacy(given: Mapping[str, Any], flags: Mapping[str, Any], where: s
     return privacy
 
 
+def resolve_attack(given: Mapping[str, Any], flags: Mapping[str, Any], where: str) -> dict:
+    """The `[attack]` table (simulated hostile clients, core/attack.py): the file's keys, then --attack/--attackers;
+    parsed now, so a bad spec is refused before anything is built."""
+    table = dict(given)
+    table.update({key: flags[flag] for flag, key in ATTACK_FLAGS.items() if flags.get(flag) is not None})
+    attack = resolve_params(ATTACK_PARAMS, table, f"{where} [attack]")
+    parse_attack(attack["kind"], attack["attackers"])
+    return attack
+
+
 def run_privacy(config: Mapping[str, Any]) -> Privacy | None:
     """The run's DP mechanism with its accountant (None without --dp); central DP is its own rule (the noised
     sum), so it takes no --aggregate."""
@@ -266,9 +278,25 @@ def check_config(config: dict, at: Path | None = None) -> None:
     name = run_name(config)
     if len(name) > MAX_NAME:
         raise ConfigError(f"--name is {len(name)} characters; at most {MAX_NAME} (it becomes a directory name)")
+    _check_attack(config)
     tspec = plugins.load("tasks", config["task"]["name"])
     if tspec.precheck is not None:   # e.g. the GPD task's data root layout, before any data is generated or read
         tspec.precheck(**knobs(config["task"]))
+
+
+def _check_attack(config: Mapping[str, Any]) -> None:
+    """Simulated attackers are an experiment of the in-memory engine: its clients are this process's; a deployment's
+    robots never take orders to attack from the server's config."""
+    attack = run_attack(config)
+    if not attack.active:
+        return
+    if config["run"]["transport"] != "memory":
+        raise ConfigError(f"--attack simulates hostile clients in the in-memory engine only, not over --transport "
+                          f"{config['run']['transport']}; for a real attack over the file drop see "
+                          "tests/test_attack_filedrop.py")
+    if attack.attackers >= config["run"]["clients"]:
+        raise ConfigError(f"--attackers {attack.attackers} leaves no honest client among the "
+                          f"{config['run']['clients']}; give at most {config['run']['clients'] - 1}")
 
 
 def precheck_strategy(sspec, config: dict, model) -> None:
@@ -394,6 +422,8 @@ def identity(config: Mapping[str, Any]) -> dict:
     privacy = config.get("privacy") or {}
     if privacy.get("mode") not in (None, "", "none"):
         out["privacy"] = privacy        # and a run without DP
+    if run_attack(config).active:
+        out["attack"] = config["attack"]    # and one without simulated attackers
     return out
 
 

@@ -582,6 +582,8 @@ class Federation:
             "codec": self.codec_summary(),
             "aggregate": self.aggregator.spec(),
             "privacy": self.privacy_summary(),
+            **({"attack": self.config["attack"]} if (self.config.get("attack") or {}).get("kind", "none") != "none"
+               else {}),
             "rounds_completed": self.state.next_round,
             "rounds_planned": self.rounds,
             "clients": len(self.client_ids),

@@ -14,6 +14,7 @@ from typing import Any, Mapping
 import torch
 
 from modfl.core import plugins
+from modfl.core.attack import Attack, parse_attack
 from modfl.core.codec import Codecs
 from modfl.core.codecspec import parse_codecs
 from modfl.core.coding import ClientCoding, KeySpace
@@ -66,9 +67,18 @@ def make_node(config: Mapping[str, Any], task, index: int, model, partition, sta
               client_id: int | None = None) -> ClientNode:
     """Client `index` of `task` as a node; `client_id` (default `index`) seeds its local updates."""
     run = config["run"]
-    return ClientNode(index if client_id is None else client_id, task.client_dataset(index), task.collate,
+    cid = index if client_id is None else client_id
+    attack = attack_of(config)
+    return ClientNode(cid, task.client_dataset(index), task.collate,
                       task.batch_size, model, partition, state, int(run["seed"]), lr=run["lr"], device=device,
-                      coding=client_coding(config, partition, state), privacy=local_noise(config))
+                      coding=client_coding(config, partition, state), privacy=local_noise(config),
+                      attack=attack if attack.hostile(cid) else None)
+
+
+def attack_of(config: Mapping[str, Any]) -> Attack:
+    """The run's simulated attack (core/attack.py); inactive without an [attack] table."""
+    table = config.get("attack") or {}
+    return parse_attack(table.get("kind"), table.get("attackers") or 1)
 
 
 @dataclass(frozen=True)

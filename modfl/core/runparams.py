@@ -75,6 +75,14 @@ def _table_flag_help(p: Param) -> str:
 AGGREGATE_FLAG_PARAMS: tuple[Param, ...] = tuple(
     Param(flag, str, None, _table_flag_help(p), nullable=True) for flag, key in AGGREGATE_FLAGS.items()
     for p in AGGREGATE_PARAMS if p.name == key)
+# `[attack]`: simulated hostile clients for robustness experiments, in-memory engine only (modfl.core.attack). Part of
+# the run's identity when kind is not none.
+ATTACK_PARAMS: tuple[Param, ...] = (
+    Param("kind", str, "none", "simulated hostile clients (experiments, in-memory engine): none, scale:F (their "
+          "honest update times F), signflip[:F] (times -F)"),
+    Param("attackers", int, 1, "how many clients attack: ids 0..N-1", min=1),
+)
+ATTACK_FLAGS: dict[str, str] = {"attack": "kind", "attackers": "attackers"}
 # `[privacy]`: user-level DP-FedAvg (docs/architecture.md, "Differential privacy"; modfl.core.privacy). Part of the
 # run's identity when mode is not none.
 PRIVACY_PARAMS: tuple[Param, ...] = (
@@ -92,11 +100,15 @@ PRIVACY_FLAG_PARAMS: tuple[Param, ...] = tuple(
     Param(flag, p.type, None, _table_flag_help(p), nullable=True, min=p.min, max=p.max)
     for flag, key in PRIVACY_FLAGS.items()
     for p in PRIVACY_PARAMS if p.name == key)
+ATTACK_FLAG_PARAMS: tuple[Param, ...] = tuple(
+    Param(flag, p.type, None, _table_flag_help(p), nullable=True, min=p.min) for flag, key in ATTACK_FLAGS.items()
+    for p in ATTACK_PARAMS if p.name == key)
 # every flag that sets a key of a table other than [run]: flag -> (table, key, the key's default)
 TABLE_FLAGS: dict[str, tuple[str, str, object]] = {
     **{f: ("codec", k, "none") for f, k in CODEC_FLAGS.items()},
     **{f: ("aggregate", k, "mean") for f, k in AGGREGATE_FLAGS.items()},
     **{f: ("privacy", k, next(p.default for p in PRIVACY_PARAMS if p.name == k)) for f, k in PRIVACY_FLAGS.items()},
+    **{f: ("attack", k, next(p.default for p in ATTACK_PARAMS if p.name == k)) for f, k in ATTACK_FLAGS.items()},
 }
 
 # [run] keys a resume may change. The transport cannot change the trajectory (replies are accumulated in client-id

@@ -117,7 +117,7 @@ class ClientNode:
     def __init__(self, client_id: int, samples: Sequence[Any], collate: Callable, batch_size: int,
                  model: nn.Module, partition: ModulePartition, initial_state: Mapping[str, torch.Tensor],
                  run_seed: int, lr: float = 1e-3, device: str = "cpu", coding: ClientCoding | None = None,
-                 privacy: Any = None):
+                 privacy: Any = None, attack: Any = None):
         self.client_id = client_id
         self.samples = samples
         self.collate = collate
@@ -132,6 +132,8 @@ class ClientNode:
         self.coding = coding
         # local DP (core/privacy.py: LocalNoise): the upload is clipped and noised here, before it is encoded
         self.privacy = privacy
+        # a simulated hostile client (core/attack.py, experiments only): what it sends instead of its honest upload
+        self.attack = attack
 
     @property
     def num_samples(self) -> int:
@@ -175,6 +177,8 @@ class ClientNode:
         if self.privacy is not None and w.upload_keys:
             upd = self.privacy.privatize(upd, w.upload_keys, derive_seed(self.run_seed, "dp-local", w.round,
                                                                          w.phase_index, self.client_id))
+        if self.attack is not None and w.upload_keys:
+            upd = self.attack.apply(upd)
         if self.coding is not None:
             upd = self.coding.encode_upload(upd, w.upload_keys, w.upload_values, w.train_modules,
                                             (self.run_seed, "up", w.round, w.phase_index, self.client_id))

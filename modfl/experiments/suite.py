@@ -34,9 +34,9 @@ from typing import Any
 from modfl.core.rundir import dump_toml
 from modfl.errors import ConfigError
 
-SECTIONS = ("run", "model", "task", "codec", "aggregate", "privacy", "log")
+SECTIONS = ("run", "model", "task", "codec", "aggregate", "privacy", "attack", "log")
 #: the tables a method may override besides [run] (and written into a run's config only when set)
-_TABLES = ("model", "task", "codec", "aggregate", "privacy", "log")
+_TABLES = ("model", "task", "codec", "aggregate", "privacy", "attack", "log")
 # [run] keys that are the suite's business, not the user's: where runs go and what they are called
 _RUNNER_OWNED = ("out", "name", "seed")
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
@@ -214,7 +214,7 @@ def run_config(shared: dict[str, dict[str, Any]], method: Method, seed: int) -> 
     cfg["run"]["seed"] = seed
     cfg["run"]["name"] = f"seed{seed}"
     cfg["strategy"] = {"name": method.strategy, **method.params}
-    keep = ("run", "model", "strategy", "task") + tuple(sec for sec in ("codec", "aggregate", "privacy", "log")
+    keep = ("run", "model", "strategy", "task") + tuple(sec for sec in ("codec", "aggregate", "privacy", "attack", "log")
                                                         if cfg[sec])
     return {k: cfg[k] for k in keep}
 
