@@ -26,3 +26,8 @@ class DataError(UserError):
 
 class PluginError(UserError):
     """A plugin cannot be found or loaded."""
+
+
+class TrainingDiverged(UserError):
+    """Local training met non-finite values: the model it started from has diverged (too much DP noise, too high a
+    learning rate, an attack the rule let through). The run stops with its last checkpoint intact."""

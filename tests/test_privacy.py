@@ -211,3 +211,33 @@ def test_cost_gives_the_noise_multiplier_that_ends_a_run_at_the_target(capsys):
     assert run.summary()["privacy"]["epsilon"] <= 8.0 < epsilon(z * 0.999, 6, 1e-5)
     code, _, err = main(capsys, "cost", "--model", "toy", "--target-epsilon", "8")
     assert code == 2 and "needs --dp central or --dp local" in err and "Traceback" not in err
+
+
+def test_a_run_the_noise_drives_to_non_finite_values_stops_in_one_line(capsys, tmp_path):
+    """z = 1e30: the noised model's next local training meets NaN; the run stops with one line that names the round,
+    phase and client and says what to change (errors.TrainingDiverged), not a traceback."""
+    from cliutil import main
+    code, _, err = main(capsys, "train", "--model", "toy", "--clients", "4", "--rounds", "3", "--dp", "central",
+                        "--clip", "1", "--noise-multiplier", "1e30", "--eval-every", "0", "--out", str(tmp_path))
+    assert code == 2 and "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    assert "round 0 phase partial: client 0" in line and "diverged" in line and "--noise-multiplier" in line, line
+
+
+def test_torchs_own_refusal_of_nan_in_training_is_the_same_one_line():
+    from modfl.core.trainer import _finite_loss
+    from modfl.errors import TrainingDiverged
+
+    class Sampler(torch.nn.Module):
+        def training_loss(self, batch):
+            torch.multinomial(torch.tensor([float("nan"), 1.0]), 1)
+
+    with pytest.raises(TrainingDiverged, match="non-finite values .*probability tensor"):
+        _finite_loss(Sampler(), None)
+
+    class Broken(torch.nn.Module):
+        def training_loss(self, batch):
+            raise RuntimeError("cannot infer the shape")   # a bug, not divergence: keeps its traceback
+
+    with pytest.raises(RuntimeError, match="cannot infer the shape"):
+        _finite_loss(Broken(), None)

@@ -12,6 +12,7 @@ client's samples in an order drawn from a generator seeded by (run, round, phase
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
@@ -21,6 +22,7 @@ from torch import nn
 
 from modfl.core.partition import ModulePartition
 from modfl.core.seeding import seed_everything
+from modfl.errors import TrainingDiverged
 
 
 @dataclass
@@ -89,7 +91,7 @@ def local_update(model: nn.Module, partition: ModulePartition, samples: Sequence
         for i in range(0, len(order), batch_size):
             batch = collate([samples[j] for j in order[i:i + batch_size]])
             batch = _to_device(batch, device)
-            loss, metrics = model.training_loss(batch)
+            loss, metrics = _finite_loss(model, batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -105,6 +107,27 @@ def local_update(model: nn.Module, partition: ModulePartition, samples: Sequence
     model.eval()
     return TrainStats(steps, nsamp, loss_sum / max(nsamp, 1), seconds,
                       {k: v / max(nsamp, 1) for k, v in metric_sums.items()})
+
+
+# torch's words for a refusal of non-finite values (`inf`, `nan`, "non-finite"), as whole words: not "infer", "info"
+_NON_FINITE = re.compile(r"\b(nan|inf)\b|non-finite|not finite", re.IGNORECASE)
+DIVERGED_HINT = ("the model this client started from has diverged; lower --lr or the DP noise (--noise-multiplier), "
+                 "raise --clip, or use a robust --aggregate")
+
+
+def _finite_loss(model: nn.Module, batch: Any):
+    """model.training_loss(batch), refusing non-finite values in one line: a NaN loss, or torch's own refusal of one
+    (e.g. `multinomial` on NaN probabilities), means the starting model diverged, not a bug in this batch."""
+    try:
+        loss, metrics = model.training_loss(batch)
+    except RuntimeError as e:
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if not _NON_FINITE.search(text):
+            raise
+        raise TrainingDiverged(f"local training met non-finite values ({text[:120]}); {DIVERGED_HINT}") from None
+    if not torch.isfinite(loss.detach()).all():
+        raise TrainingDiverged(f"local training's loss is {float(loss.detach())}; {DIVERGED_HINT}")
+    return loss, metrics
 
 
 def _to_device(batch: Any, device: str) -> Any:

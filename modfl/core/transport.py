@@ -25,6 +25,7 @@ from modfl.core.partition import ModulePartition
 from modfl.core.seeding import derive_seed
 from modfl.core.statedict import clone_state, delta
 from modfl.core.trainer import local_update
+from modfl.errors import TrainingDiverged
 
 
 @dataclass(frozen=True)
@@ -165,9 +166,12 @@ class ClientNode:
         before = {k: self.state[k].clone() for k in w.upload_keys}
         self.model.load_state_dict(self.state, strict=True)
         seed = derive_seed(self.run_seed, "client-update", w.round, w.phase_index, self.client_id)
-        stats = local_update(self.model, self.partition, self.samples, self.collate, w.train_modules,
-                             w.local_epochs, self.batch_size, seed, lr=self.lr, device=self.device,
-                             train_keys=w.train_keys)
+        try:
+            stats = local_update(self.model, self.partition, self.samples, self.collate, w.train_modules,
+                                 w.local_epochs, self.batch_size, seed, lr=self.lr, device=self.device,
+                                 train_keys=w.train_keys)
+        except TrainingDiverged as e:
+            raise TrainingDiverged(f"round {w.round} phase {w.phase_name}: client {self.client_id}: {e}") from None
         after = {k: v.detach().to("cpu") for k, v in self.model.state_dict().items()}
         # the client keeps everything it trained (and its own integer buffers) as its local state
         for k, v in after.items():
