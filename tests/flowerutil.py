@@ -30,6 +30,7 @@ class FakeGrid:
         self.silent, self.hold, self.down = set(), set(), set()
         self._held: dict[int, list] = {}        # node -> messages it will answer on release
         self._replies: dict[str, object] = {}   # message id -> reply
+        self._lost: dict[str, object] = {}      # message id -> its "node unavailable" error (never consumed)
         self._count = 0
 
     def get_node_ids(self):
@@ -70,7 +71,9 @@ class FakeGrid:
         return [m.metadata.message_id for m in messages]
 
     def pull_messages(self, message_ids):
-        return [self._replies.pop(i) for i in list(message_ids) if i in self._replies]
+        ids = list(message_ids)
+        return ([self._lost[i] for i in ids if i in self._lost]
+                + [self._replies.pop(i) for i in ids if i in self._replies])
 
     def send_and_receive(self, messages, timeout=None):
         ids = self.push_messages(messages)
@@ -83,10 +86,11 @@ class FakeGrid:
             self._replies[m.metadata.message_id] = self._answer(m)
 
     def offline(self, node):
-        """The node's heartbeat stops: what it was sent is lost (Flower's NODE_UNAVAILABLE error replies)."""
+        """The node's heartbeat stops: what it was sent is lost (Flower's NODE_UNAVAILABLE error replies). As a
+        SuperLink does, the error stays the message's reply: every later pull of that message id gets it again."""
         self.down.add(node)
         for m in self._held.pop(node, []):
-            self._replies[m.metadata.message_id] = self._reply(
+            self._lost[m.metadata.message_id] = self._reply(
                 m, 0, None, SimpleNamespace(code=5, reason="Error: Node Unavailable"))
 
     def online(self, node):

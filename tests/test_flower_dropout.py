@@ -135,8 +135,12 @@ def test_a_node_lost_in_a_phase_and_back_gets_its_message_again_and_the_run_equa
             return ids
 
     grid = Lost(3)
-    fl = _run(cfg, tmp_path, grid)
+    # a reply timeout, so a server that never takes the rejoined node's reply fails instead of waiting forever
+    fl = _run(cfg, tmp_path, grid, reply_timeout_s=20)
     assert grid.gone
+    # sent twice, lost once: the lost message's error (which Flower hands out on every pull) is not read again
+    again = [m for m in grid.sent if m.metadata.group_id == "r0p0" and m.metadata.dst_node_id == FIRST + 1]
+    assert len(again) == 2
     assert all(torch.equal(fl.federation.global_state[k], mem.federation.global_state[k])
                for k in mem.federation.global_state)
     assert not (tmp_path / CLOSURES_DIR).exists()

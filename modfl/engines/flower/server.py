@@ -146,7 +146,8 @@ class FlowerTransport(Transport):
         while True:
             waiting = [mid for mid, c in sent.items() if c not in got and c not in lost]
             for reply in (self.grid.pull_messages(waiting) if waiting else ()):
-                cid = sent.get(reply.metadata.reply_to_message_id)
+                mid = reply.metadata.reply_to_message_id
+                cid = sent.get(mid)
                 if cid is None or cid in got or cid in lost:
                     continue            # a stray or duplicate reply: not one of this exchange's messages
                 if reply.has_error():
@@ -155,6 +156,10 @@ class FlowerTransport(Transport):
                         raise UserError(f"client {cid} (Flower node {self.node_of[cid]}) failed on {kind} in round "
                                         f"{r} phase {pi}: {_reason(reply.error.reason)}")
                     lost[cid] = why
+                    # never asked for again: the SuperLink stores its "node unavailable" error as the message's
+                    # reply and hands it out again, which would mark the client lost anew after it was sent the
+                    # message again (a restarted SuperNode's answers were skipped, the message resent forever)
+                    del sent[mid]
                     continue
                 got[cid] = reply.content
             pending = sorted(set(contents) - set(got))
