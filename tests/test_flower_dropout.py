@@ -186,3 +186,43 @@ def test_a_deployed_serverapp_killed_mid_run_resumes_with_the_same_command_and_e
     from safetensors.torch import load_file
     final = load_file(str(run_dir / "final.safetensors"))
     assert all(torch.equal(final[k], mem.federation.global_state[k]) for k in mem.federation.global_state)
+
+
+def test_a_resumed_deployment_logs_each_rounds_messages_once_and_keeps_the_replayed_ones_apart(tmp_path):
+    """flower_messages.csv after a ServerApp killed in round 2 (its messages sent and logged) and resumed from round
+    1's checkpoint: the rows of round 2 are there once (the resumed run's), the killed run's round-2 rows are in
+    flower_messages.replayed.csv, and the log's tensor bytes still add up to the ledger."""
+    from modfl.engines.flower.server import LOG_FILE, REPLAYED_FILE
+    from modfl.engines.flower.server_app import run_deployed
+    cfg = _config("adaptive", clients=3, rounds=3)
+    cfg["run"]["out"] = str(tmp_path / "runs")
+
+    class Dies(FakeGrid):
+        """The ServerApp dies waiting for round 2's first replies: their messages went out and are logged."""
+        def pull_messages(self, message_ids):
+            if any(m.metadata.group_id == "r2p0" for m in self.sent):
+                raise KeyboardInterrupt
+            return super().pull_messages(message_ids)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_deployed(Dies(3), cfg, wait_nodes_s=5)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    before = list(csv.DictReader((run_dir / LOG_FILE).open()))
+    killed_r2 = [r for r in before if r["round"] == "2"]
+    assert killed_r2
+    run_deployed(FakeGrid(3), cfg, wait_nodes_s=5)
+    rows = list(csv.DictReader((run_dir / LOG_FILE).open()))
+    keys = [tuple(r[k] for k in ("round", "phase_index", "client", "kind", "record", "direction"))
+            for r in rows if r["round"] != "-1"]      # round -1: each session's hellos and restores
+    assert len(keys) == len(set(keys)) and {k[0] for k in keys} == {"0", "1", "2"}
+    assert list(csv.DictReader((run_dir / REPLAYED_FILE).open())) == killed_r2
+    # what the ledger counts, per round, phase, client and direction, crossed in the log's messages once
+    moved, counted = {}, {}
+    for r in rows:
+        if int(r["tensor_bytes"]) and (r["record"] in ("download", "update") or r["record"].startswith("broadcast-")):
+            k = (r["round"], r["phase_index"], r["client"], r["direction"])
+            moved[k] = moved.get(k, 0) + int(r["tensor_bytes"])
+    for r in _ledger(run_dir):
+        k = (r["round"], r["phase_index"], r["client"], r["direction"])
+        counted[k] = counted.get(k, 0) + int(r["bytes"])
+    assert moved == counted

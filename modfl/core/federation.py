@@ -455,10 +455,12 @@ class Federation:
             # killed during round 0: start over, keeping only the (deterministic) evaluation of the untrained model
             self.metrics_lines = [ln for ln in rd.read_metrics() if ln["round"] < 0]
             rd.rewrite_metrics(self.metrics_lines)
+            self.transport.resumed(0)
             return 0
         info = self._read_latest()
         record = info.get("integrity") or {}
         self.run_id = record.get("run_id")
+        self.transport.resumed(int(info["next_round"]))
         self._restore_global(info, record)
         if info.get("clients"):
             self.transport.load_client_states(self._read_clients(info, record))

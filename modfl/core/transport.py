@@ -76,6 +76,12 @@ class Transport(ABC):
     def load_client_states(self, states: Mapping[int, Mapping[str, torch.Tensor]]) -> None:
         pass
 
+    def resumed(self, next_round: int) -> None:
+        """A resume continues the run from `next_round` (called before its checkpoint's client states are loaded):
+        rounds from there on run again, though a killed process may have run some of them after its last checkpoint.
+        A transport that logs per round drops what it logged of them, as the loop does with metrics.jsonl and the
+        ledger."""
+
     def client_models(self, round: int) -> dict[int, dict[str, torch.Tensor]] | None:
         """Every client's own model as it stands after `round`, for a strategy that evaluates clients' models (iso) and
         for its final client models. Apart from `client_states`, which checkpoints call every round, this is asked for

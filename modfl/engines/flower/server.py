@@ -15,6 +15,7 @@ logs every record sent or received: its tensor payload (what the ledger counts) 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from pathlib import Path
@@ -29,6 +30,7 @@ require_flower()
 from flwr.app import Message  # noqa: E402
 from flwr.serverapp import Grid  # noqa: E402
 
+from modfl.core.atomic import atomic_write_text  # noqa: E402
 from modfl.core.closing import Closing, Closures  # noqa: E402
 from modfl.core.coding import split_codec_state  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply, Transport  # noqa: E402
@@ -37,6 +39,7 @@ from modfl.engines.flower.client_app import config_hash  # noqa: E402
 from modfl.errors import UserError  # noqa: E402
 
 LOG_FILE = "flower_messages.csv"
+REPLAYED_FILE = "flower_messages.replayed.csv"   # rows of rounds a resume ran again, moved out of LOG_FILE
 CLOSURES_DIR = "flower_closures"      # phases closed at their deadline (core/closing.py), in the run directory
 LOG_FIELDS = ("round", "phase_index", "client", "kind", "record", "direction", "tensor_bytes", "record_bytes")
 
@@ -90,15 +93,34 @@ class FlowerTransport(Transport):
         return self._absent
 
     # -- messages ---------------------------------------------------------------------------------------------------------
-    def _log(self, rows: list[tuple]) -> None:
-        if self.log_path is None or not rows:
+    def _log(self, rows: list[tuple], path: Path | None = None) -> None:
+        path = path or self.log_path
+        if path is None or not rows:
             return
-        new = not self.log_path.exists()
-        with self.log_path.open("a", newline="") as f:
+        new = not path.exists()
+        cut = not new and not _ends_a_line(path)
+        with path.open("a", newline="") as f:
+            if cut:
+                f.write("\r\n")    # a line a killed process left unfinished stays a line of its own
             w = csv.writer(f)
             if new:
                 w.writerow(LOG_FIELDS)
             w.writerows(rows)
+
+    def resumed(self, next_round: int) -> None:
+        """The rows of rounds from `next_round` on (a killed ServerApp's, logged after its last checkpoint) move to
+        flower_messages.replayed.csv: the log then holds each round's messages once, as the ledger and metrics.jsonl
+        do, and what crossed the wire before the kill is kept. Each session's hello and restore rows (round -1)
+        stay."""
+        if self.log_path is None or not self.log_path.exists():
+            return
+        with self.log_path.open(newline="") as f:
+            # a line a kill cut short is dropped
+            rows = [row for row in csv.reader(f) if len(row) == len(LOG_FIELDS) and row[0].lstrip("-").isdigit()]
+        self._log([row for row in rows if int(row[0]) >= next_round], self.log_path.with_name(REPLAYED_FILE))
+        buf = io.StringIO()
+        csv.writer(buf).writerows([LOG_FIELDS, *(row for row in rows if int(row[0]) < next_round)])
+        atomic_write_text(self.log_path, buf.getvalue())
 
     def _rows(self, r: int, pi: int, cid: int, kind: str, direction: str, content, broadcasts=()) -> list[tuple]:
         rows = []
@@ -144,24 +166,7 @@ class FlowerTransport(Transport):
         announced: set[int] = set()
         self._absent = ()
         while True:
-            waiting = [mid for mid, c in sent.items() if c not in got and c not in lost]
-            for reply in (self.grid.pull_messages(waiting) if waiting else ()):
-                mid = reply.metadata.reply_to_message_id
-                cid = sent.get(mid)
-                if cid is None or cid in got or cid in lost:
-                    continue            # a stray or duplicate reply: not one of this exchange's messages
-                if reply.has_error():
-                    why = LOST_CODES.get(int(reply.error.code))
-                    if why is None:
-                        raise UserError(f"client {cid} (Flower node {self.node_of[cid]}) failed on {kind} in round "
-                                        f"{r} phase {pi}: {_reason(reply.error.reason)}")
-                    lost[cid] = why
-                    # never asked for again: the SuperLink stores its "node unavailable" error as the message's
-                    # reply and hands it out again, which would mark the client lost anew after it was sent the
-                    # message again (a restarted SuperNode's answers were skipped, the message resent forever)
-                    del sent[mid]
-                    continue
-                got[cid] = reply.content
+            self._take(sent, got, lost, kind, r, pi)
             pending = sorted(set(contents) - set(got))
             if not pending:
                 break
@@ -193,6 +198,29 @@ class FlowerTransport(Transport):
             self.pending[cid] = []      # delivered with this message
         self._log(rows)
         return got
+
+    def _take(self, sent: dict[str, int], got: dict[int, object], lost: dict[int, str], kind: str, r: int,
+              pi: int) -> None:
+        """Pull the replies still awaited (`sent`: message id -> client) into `got`, or `lost` (why) for a message
+        Flower reports lost; any other error reply fails the run in one line."""
+        waiting = [mid for mid, c in sent.items() if c not in got and c not in lost]
+        for reply in (self.grid.pull_messages(waiting) if waiting else ()):
+            mid = reply.metadata.reply_to_message_id
+            cid = sent.get(mid)
+            if cid is None or cid in got or cid in lost:
+                continue            # a stray or duplicate reply: not one of this exchange's messages
+            if reply.has_error():
+                why = LOST_CODES.get(int(reply.error.code))
+                if why is None:
+                    raise UserError(f"client {cid} (Flower node {self.node_of[cid]}) failed on {kind} in round "
+                                    f"{r} phase {pi}: {_reason(reply.error.reason)}")
+                lost[cid] = why
+                # never asked for again: the SuperLink stores its "node unavailable" error as the message's reply
+                # and hands it out again, which would mark the client lost anew after it was sent the message
+                # again (a restarted SuperNode's answers were skipped, the message resent forever)
+                del sent[mid]
+                continue
+            got[cid] = reply.content
 
     def _rejoined(self, lost: Mapping[int, str]) -> list[int]:
         """The lost clients whose node is online again: the same Flower node id (a SuperNode restarted with its
@@ -325,6 +353,15 @@ class FlowerTransport(Transport):
             r, pi = self._where
             self._exchange(wire.APPLY, {c: self._content(wire.APPLY, c) for c in waiting}, r, pi, self.closing)
         self._closed = True
+
+
+def _ends_a_line(path: Path) -> bool:
+    with path.open("rb") as f:
+        f.seek(0, 2)
+        if f.tell() == 0:
+            return True
+        f.seek(-1, 2)
+        return f.read(1) == b"\n"
 
 
 def _reason(text: str) -> str:
