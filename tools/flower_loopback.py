@@ -147,6 +147,141 @@ def kill_after_hello(procs: list, i: int, runs: Path, timeout: float = 600.0) ->
         time.sleep(0.5)
 
 
+def _log_has(path: Path, *needles: str) -> bool:
+    """`needles` appear in this order in the log at `path`."""
+    try:
+        text = path.read_text(errors="replace")
+    except FileNotFoundError:
+        return False
+    at = 0
+    for n in needles:
+        at = text.find(n, at)
+        if at < 0:
+            return False
+    return True
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below `pid` (from /proc): the SuperLink starts its SuperExec detached, in a session of its own,
+    so a process group does not reach the ServerApp processes."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+class Supervisor(threading.Thread):
+    """SuperNode `i` under a supervisor (systemd's `Restart=on-failure`, `RestartSec=restart_s`), SIGKILLed once it
+    has received its first train message (a robot that crashes mid-phase).
+
+    After the kill the SuperLink refuses the restarted node (same key) until the dead one's heartbeat expired, and the
+    refused SuperNode exits; the supervisor starts it again (same key, state dir and partition) each time it exits,
+    until the run ends. `attempts` records each restart: when, its exit code (None: still running) and its log."""
+
+    def __init__(self, i: int, start_node, procs: list, logs: Path, restart_s: float, timeout: float = 900.0):
+        super().__init__(daemon=True)
+        self.i, self.start_node, self.procs, self.logs = i, start_node, procs, logs
+        self.restart_s, self.timeout = restart_s, timeout
+        self.stop = threading.Event()
+        self.killed_at: float | None = None
+        self.attempts: list[dict] = []
+
+    def run(self) -> None:
+        deadline = time.monotonic() + self.timeout
+        first = self.logs / f"supernode{self.i}.log"
+        # the train message is with the node (pulled and confirmed): its phase cannot finish without this node
+        while not _log_has(first, "Receiving: train message", "Received successfully"):
+            if self.stop.wait(0.2) or time.monotonic() > deadline:
+                return
+        p = self.procs[1 + self.i]
+        os.killpg(p.pid, signal.SIGKILL)
+        self.killed_at = time.time()
+        print(f"[loopback] SIGKILLed SuperNode {self.i} (pid {p.pid}) with a train message in flight", flush=True)
+        while not self.stop.wait(self.restart_s):
+            if p.poll() is None:
+                continue
+            if self.attempts:
+                self.attempts[-1]["exit"] = p.returncode
+            name = f"supernode{self.i}-restart{len(self.attempts) + 1}"
+            p = self.start_node(self.i, name)
+            self.attempts.append({"log": name, "started": time.time(), "exit": None})
+
+    def report(self) -> dict:
+        for a in self.attempts:
+            text = (self.logs / f"{a['log']}.log").read_text(errors="replace")
+            a["accepted"] = "SuperNode ID:" in text
+            # what Flower said when it refused the node (exit code 305: "Failed to activate SuperNode")
+            errors = [ln for ln in text.splitlines() if "Exit Code" in ln or "Failed to" in ln]
+            a["refusal"] = " / ".join(e.split(":", 1)[-1].strip() for e in errors)[-300:]
+        return {"node": self.i, "killed_at": self.killed_at, "attempts": self.attempts}
+
+
+def latest_round(runs: Path) -> int | None:
+    """The round of the newest checkpoint under `runs` (None: none yet). latest.json is written atomically."""
+    for ck in runs.glob("*/checkpoints/latest.json"):
+        try:
+            return int(json.loads(ck.read_text())["round"])
+        except (OSError, ValueError, KeyError):
+            return None
+    return None
+
+
+def kill_serverapp_after(link_pid: int, runs: Path, rnd: int, timeout: float) -> dict:
+    """SIGKILL the ServerApp process once the run has checkpointed round `rnd`: the SuperLink and the SuperNodes keep
+    running (a ServerApp host that crashed)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        at = latest_round(runs)
+        if at is not None and at >= rnd:
+            apps = [p for p in _descendants(link_pid) if "flwr-serverapp" in _cmdline(p)]
+            if apps:
+                for pid in apps:
+                    os.kill(pid, signal.SIGKILL)
+                at = latest_round(runs)       # what the run had checkpointed when it died
+                print(f"[loopback] SIGKILLed the ServerApp (pid {apps}) after round {at}'s checkpoint", flush=True)
+                return {"pids": apps, "checkpoint_round": at}
+        time.sleep(0.2)
+    raise SystemExit(f"[loopback] no checkpoint of round {rnd} within {timeout:.0f} s")
+
+
+def first_run_killed(run_cmd: list[str], link_pid: int, work: Path, logs: Path, env: dict, rnd: int,
+                     timeout: float) -> dict:
+    """Submit the run, SIGKILL its ServerApp after round `rnd`'s checkpoint, and stop the streaming `flwr run` (as
+    its user would with Ctrl-C once its server died)."""
+    f = (logs / "flwr-run-killed.log").open("w")
+    cli = subprocess.Popen([str(BIN / "flwr"), *run_cmd], stdout=f, stderr=subprocess.STDOUT, env=env, cwd=work,
+                           start_new_session=True)
+    try:
+        killed = kill_serverapp_after(link_pid, work / "runs", rnd, timeout)
+    finally:
+        if cli.poll() is None:
+            os.killpg(cli.pid, signal.SIGINT)
+        try:
+            cli.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(cli.pid, signal.SIGKILL)
+            cli.wait()
+        f.close()
+    return killed
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=None, help="keep everything here (default: a temp directory)")
@@ -161,6 +296,12 @@ def main() -> int:
                     help="a run-config entry of the modfl App, e.g. deadline-s=20 quorum=2")
     ap.add_argument("--kill-node", type=int, default=None, metavar="I",
                     help="SIGKILL SuperNode I once the nodes were greeted (a robot that leaves and never returns)")
+    ap.add_argument("--restart-node", type=int, default=None, metavar="I",
+                    help="SIGKILL SuperNode I once it received a train message, and restart it as a supervisor "
+                         "would (same key, state dir and partition; again each time it exits)")
+    ap.add_argument("--restart-s", type=float, default=5.0, help="the supervisor's RestartSec for --restart-node")
+    ap.add_argument("--kill-serverapp-after-round", type=int, default=None, metavar="R",
+                    help="SIGKILL the ServerApp once round R is checkpointed, then run the same flwr run again")
     ap.add_argument("--check-too-few", action="store_true",
                     help="first submit a run that needs one node more than there are: it must fail in one line "
                          "with the run failed in flwr ls")
@@ -216,17 +357,22 @@ root-certificates = "{certs / 'ca.crt'}"
         tls = check_tls("127.0.0.1", port, certs / "ca.crt")
         print(f"[loopback] SuperLink speaks {tls['tls_version']} (verified against the generated CA); plain HTTP "
               f"{'ANSWERED' if tls['plain_http_answered'] else 'refused'}", flush=True)
+        def start_node(i: int, name: str) -> subprocess.Popen:
+            # the same key, ClientApp port, partition and state dir at every (re)start of node i
+            return start(name, [str(BIN / "flower-supernode"), "--superlink", link,
+                                "--root-certificates", str(certs / "ca.crt"),
+                                "--auth-supernode-private-key", str(certs / f"node{i}.key"),
+                                "--port", str(node_ports[i]),
+                                "--node-config", f'partition-id={i} num-partitions={args.clients} '
+                                                 f'state-dir="{work / "nodes" / f"node{i}"}"'])
+
+        node_ports = [_free_port() for _ in range(args.clients)]
         for i in range(args.clients):
-            priv, pub = make_node_key(certs, f"node{i}")
+            _, pub = make_node_key(certs, f"node{i}")
             # node authentication: only registered public keys may connect
             flwr("supernode", "register", str(pub), "loopback")
-            state = work / "nodes" / f"node{i}"
-            state.mkdir(parents=True, exist_ok=True)
-            start(f"supernode{i}", [str(BIN / "flower-supernode"), "--superlink", link,
-                                    "--root-certificates", str(certs / "ca.crt"),
-                                    "--auth-supernode-private-key", str(priv), "--port", str(_free_port()),
-                                    "--node-config", f'partition-id={i} num-partitions={args.clients} '
-                                                     f'state-dir="{state}"'])
+            (work / "nodes" / f"node{i}").mkdir(parents=True, exist_ok=True)
+            start_node(i, f"supernode{i}")
         cfg = work / "modfl.toml"
         modfl_config(cfg, args.clients, args.rounds, args.strategy, work / "runs", args.model, args.preset, args.opt)
         too_few = None
@@ -244,11 +390,23 @@ root-certificates = "{certs / 'ca.crt'}"
             killer = threading.Thread(target=kill_after_hello, args=(procs, args.kill_node, work / "runs"),
                                       daemon=True)
             killer.start()
+        supervisor = None
+        if args.restart_node is not None:
+            supervisor = Supervisor(args.restart_node, start_node, procs, logs, args.restart_s, args.timeout)
+            supervisor.start()
         extra = " ".join(args.run_config)
+        run_cmd = ["run", str(APP), "loopback", "--run-config",
+                   f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300 {extra}'.strip(), "--stream"]
         print(f"[loopback] flwr run ({args.clients} SuperNodes, {args.strategy}, {args.rounds} round(s))", flush=True)
-        r = flwr("run", str(APP), "loopback", "--run-config",
-                 f'config="{cfg}" out="{work / "runs"}" wait-nodes-s=300 {extra}'.strip(),
-                 "--stream", check=False, timeout=args.timeout)
+        serverapp_killed = None
+        if args.kill_serverapp_after_round is not None:
+            serverapp_killed = first_run_killed(run_cmd, procs[0].pid, work, logs, env,
+                                                args.kill_serverapp_after_round, args.timeout)
+            serverapp_killed["runs"] = run_statuses(flwr)
+            print("[loopback] the same flwr run again", flush=True)
+        r = flwr(*run_cmd, check=False, timeout=args.timeout)
+        if supervisor is not None:
+            supervisor.stop.set()
         (logs / "flwr-run.log").write_text(r.stdout + r.stderr)
         summaries = sorted((work / "runs").glob("*/summary.json"))
         if r.returncode != 0 or not summaries:
@@ -261,9 +419,13 @@ root-certificates = "{certs / 'ca.crt'}"
         registered = flwr("supernode", "list", "loopback", "--format", "json", check=False, timeout=60).stdout
         print(json.dumps({"run_dir": str(summaries[-1].parent), "wall_s": time.monotonic() - t0, "tls": tls,
                           "summary": s, "supernodes": registered, "too_few": too_few,
-                          "killed": args.kill_node, "runs": run_statuses(flwr)}), flush=True)
+                          "killed": args.kill_node, "runs": run_statuses(flwr),
+                          "restarted": supervisor.report() if supervisor is not None else None,
+                          "serverapp_killed": serverapp_killed}), flush=True)
         return 0
     finally:
+        # the SuperLink's SuperExec and ServerApps run detached (a session of their own): stop them by id too
+        below = _descendants(procs[0].pid) if procs else []
         for p in reversed(procs):
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGTERM)
@@ -272,6 +434,11 @@ root-certificates = "{certs / 'ca.crt'}"
                 p.wait(20)
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
+        for pid in below:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
         if args.workdir is None and os.environ.get("MODFL_KEEP_LOOPBACK") != "1":
             shutil.rmtree(work, ignore_errors=True)
 
