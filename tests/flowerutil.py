@@ -15,6 +15,7 @@ from flwr.app import Context, RecordDict
 from flwr.supercore.inflatable.inflatable_object import get_all_nested_objects
 from flwr.supercore.inflatable.inflatable_utils import inflate_object_from_contents
 
+from modfl.engines.flower import client_app
 from modfl.engines.flower.client_app import handle
 
 
@@ -95,6 +96,20 @@ class FakeGrid:
 
     def online(self, node):
         self.down.discard(node)
+
+    def lose_reply(self, m):
+        """The node answered `m`, but its reply never reached the SuperLink (the node died first): the message is
+        reported lost ("node unavailable"), as a SuperLink does once the node's heartbeat stopped."""
+        self._replies.pop(m.metadata.message_id, None)
+        self._lost[m.metadata.message_id] = self._reply(m, 0, None,
+                                                        SimpleNamespace(code=5, reason="Error: Node Unavailable"))
+
+    def restart(self, node):
+        """The node's SuperNode is restarted: a fresh Context (Flower keeps nothing of it), no node built yet."""
+        ctx = self.contexts[node]
+        self.contexts[node] = Context(run_id=1, node_id=node, node_config=ctx.node_config, state=RecordDict(),
+                                      run_config={})
+        client_app._NODES.clear()
 
     def _wire(self, content: RecordDict) -> RecordDict:
         if not self.serialize:

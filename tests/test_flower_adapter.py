@@ -252,6 +252,48 @@ def test_a_restarted_supernode_keeps_its_residuals(tmp_path):
     assert any(k.startswith("codec/residual/") for k in saved)
 
 
+def test_a_node_killed_after_saving_its_state_answers_the_message_sent_again_as_it_did_the_first_time(tmp_path):
+    """Client 1's SuperNode answers round 1's second phase - its new state saved in its state dir - and is killed
+    before the reply leaves: the SuperLink says "node unavailable", the node is restarted (a fresh context, its state
+    dir) and the server sends the same message again. The node answers it from the state it had before it (with
+    codecs its mirror and residuals are not moved twice), so the run is still the memory one bitwise."""
+    cfg = _config("adaptive", zeta=2, rounds=2, codec="topk:0.05", down="int8:stochastic")
+    mem = Assembled(cfg, None)
+    mem.federation.run()
+
+    class DiesBeforeItsReplyLeaves(FakeGrid):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.died = 0
+
+        def push_messages(self, messages):
+            messages = list(messages)
+            ids = super().push_messages(messages)
+            for m in messages:
+                node = m.metadata.dst_node_id
+                if not self.died and m.metadata.group_id == "r1p1" and node == 7001 and \
+                        m.metadata.message_type == wire.TRAIN:
+                    self.died += 1
+                    # it answered (and saved its state); the reply never reached the SuperLink
+                    self.lose_reply(m)
+                    self.restart(node)
+            return ids
+
+    grid = DiesBeforeItsReplyLeaves(4, node_config={i: {"state-dir": str(tmp_path / f"node{i}")} for i in range(4)},
+                                    serialize=True)
+    fl = Assembled(with_transport(cfg, "flower-deployment", poll_s=0.01, reply_timeout_s=20), tmp_path, link=grid)
+    fl.federation.run()
+    fl.transport.close()
+    assert grid.died == 1
+    again = [m for m in grid.sent if m.metadata.group_id == "r1p1" and m.metadata.dst_node_id == 7001
+             and m.metadata.message_type == wire.TRAIN]
+    assert len(again) == 2 and again[0].content is again[1].content      # the same message, sent again
+    assert _equal(mem.federation.global_state, fl.federation.global_state)
+    assert mem.federation.ledger.to_csv() == fl.federation.ledger.to_csv()
+    from modfl.core.rundir import load_tensors
+    assert _equal(load_tensors(tmp_path / "node1" / client_app.STATE_FILE)[0], mem.transport.client_states()[1])
+
+
 def test_iso_and_resume_use_the_clients_states(tmp_path):
     from modfl.session import finish_run
     cfg = _config("iso", rounds=2)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import torch
@@ -38,6 +39,8 @@ from modfl.errors import UserError  # noqa: E402
 STATE_KEY = "modfl-state"
 CONFIG_KEY = "modfl-config"
 STATE_FILE = "flower_client_state.safetensors"
+BEFORE_FILE = "flower_client_state.before.safetensors"  # the state before the last message answered
+ANSWERED_KEY = "modfl-answered"     # context.state: the id of the last message the node answered
 CONFIG_FILE = "flower_client_config.json"       # the hello's config (JSON), for a restarted SuperNode
 
 # (config hash, partition id, data root, device) -> (node, its initial state); one process may serve several nodes
@@ -82,7 +85,7 @@ def _config(rec: ConfigRecord, context: Context, state_dir: str | None) -> tuple
     return json.loads(text), h
 
 
-def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None]:
+def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | None, dict]:
     pid, num, root, state_dir, device = _node_config(context)
     config, h = _config(rec, context, state_dir)
     n = int(config["run"]["clients"])
@@ -99,13 +102,53 @@ def _node(rec: ConfigRecord, context: Context) -> tuple[ClientNode, str, Path | 
         _NODES[key] = (node, {k: v.clone() for k, v in node.saved_state().items()})
     node, initial = _NODES[key]
     spath = Path(state_dir) / STATE_FILE if state_dir else None
+    return node, h, spath, initial
+
+
+def _load(path: Path | None, h: str) -> tuple[dict, dict] | None:
+    """A state file's tensors and metadata, if it is there and this federation's."""
+    if path is None or not path.exists():
+        return None
+    tensors, meta = load_tensors(path)
+    return (tensors, meta) if meta.get("config_hash") == h else None
+
+
+def _start_state(mid: str | None, context: Context, spath: Path | None, h: str, initial) -> tuple[dict, bool]:
+    """The state the node answers message `mid` from, and whether it answered `mid` already. A message comes again
+    when its reply never reached the SuperLink (the node was killed after it had saved its new state, or the reply got
+    lost); the node then answers it from the state it had before it (its state dir keeps that one), so its reply and
+    new state are the first time's - with codecs, the mirror and the residuals do not move twice."""
+    before = spath.with_name(BEFORE_FILE) if spath is not None else None
     if STATE_KEY in context.state:
-        _restore(node, wire.from_record(context.state[STATE_KEY]))
-    elif spath is not None and spath.exists() and load_tensors(spath)[1].get("config_hash") == h:
-        _restore(node, load_tensors(spath)[0])    # a restarted SuperNode: its own state from disk
+        state = wire.from_record(context.state[STATE_KEY])
+        answered = str(context.state[ANSWERED_KEY]["id"]) if ANSWERED_KEY in context.state else None
     else:
-        _restore(node, initial)
-    return node, h, spath
+        # a restarted SuperNode: its own state from disk; only the state before a message when it was killed
+        # between setting that one aside and writing the new one (it had not answered that message yet)
+        disk = _load(spath, h) or _load(before, h)
+        state, answered = (disk[0], disk[1].get("answered")) if disk is not None else (initial, None)
+    if mid is not None and mid == answered:
+        prev = _load(before, h)
+        if prev is not None:
+            return prev[0], True
+    return state, False
+
+
+def _keep(node: ClientNode, context: Context, spath: Path | None, h: str, mid: str | None, again: bool) -> None:
+    """The node's whole state after answering `mid`: in context.state and in its state dir (the state before the
+    message set aside first, unless this was the message again)."""
+    saved = node.saved_state()
+    context.state[STATE_KEY] = wire.to_record(saved)
+    if mid is not None:
+        context.state[ANSWERED_KEY] = ConfigRecord({"id": mid})
+    if spath is None:
+        return
+    if mid is not None and not again and spath.exists():
+        os.replace(spath, spath.with_name(BEFORE_FILE))
+    meta = {"config_hash": h, "client": str(node.client_id), "format": "modfl-flower-client-state-1"}
+    if mid is not None:
+        meta["answered"] = mid
+    save_tensors(spath, saved, meta)
 
 
 def _restore(node: ClientNode, saved) -> None:
@@ -124,7 +167,10 @@ def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
     if "threads" in rec:
         # the run's thread count, before the node computes anything: float32 sums depend on it
         apply_threads(int(rec["threads"]))
-    node, h, spath = _node(rec, context)
+    node, h, spath, initial = _node(rec, context)
+    mid = str(rec["msg-id"]) if "msg-id" in rec else None
+    start, again = _start_state(mid, context, spath, h, initial)
+    _restore(node, start)
     for b in wire.broadcasts_of(content):
         node.receive(b)
     if kind == wire.HELLO:
@@ -139,11 +185,7 @@ def handle(kind: str, content: RecordDict, context: Context) -> RecordDict:
             _restore(node, wire.from_record(content["state"]))
         out = RecordDict({"modfl": ConfigRecord({"partition-id": node.client_id})})
     # the whole state: with codecs the mirror and residuals too, so a restarted SuperNode sends what it would have
-    saved = node.saved_state()
-    context.state[STATE_KEY] = wire.to_record(saved)
-    if spath is not None:
-        save_tensors(spath, saved, {"config_hash": h, "client": str(node.client_id),
-                                    "format": "modfl-flower-client-state-1"})
+    _keep(node, context, spath, h, mid, again)
     return out
 
 

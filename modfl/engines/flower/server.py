@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import secrets
 import time
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
@@ -83,6 +84,7 @@ class FlowerTransport(Transport):
         self._absent: tuple[int, ...] = ()
         self._states: dict[int, dict[str, torch.Tensor]] = {}     # the last state each client handed over
         self._closed = False
+        self._session, self._count = secrets.token_hex(6), 0      # the messages' ids (`_content`)
         self._connect(wait_nodes_s)
 
     def enrolled(self) -> dict[int, int]:
@@ -235,8 +237,11 @@ class FlowerTransport(Transport):
         return sorted(c for c in lost if self.node_of[c] in online or self.node_of[c] in new)
 
     def _content(self, kind: str, cid: int, **kw):
+        # an id of its own (this ServerApp's session, a count): sent again, the message keeps it, so a node that
+        # answered it before its reply was lost answers it from the state it had before it
+        self._count += 1
         return wire.server_content(kind, self.hash, broadcasts=[t for _, _, t in self.pending[cid]],
-                                   threads=self.threads, **kw)
+                                   threads=self.threads, msg_id=f"{self._session}-{self._count}", **kw)
 
     # -- setup ------------------------------------------------------------------------------------------------------------
     def _hello(self, nodes: Sequence[int], timeout_s: float) -> dict[int, int]:

@@ -125,12 +125,16 @@ def parse_work(rec: ConfigRecord, download: Mapping[str, torch.Tensor], client_i
 
 
 def server_content(kind: str, config_hash: str, *, broadcasts=(), download=None, state=None, config: dict | None = None,
-                   work: PhaseWork | None = None, threads: int = 0) -> RecordDict:
+                   work: PhaseWork | None = None, threads: int = 0, msg_id: str | None = None) -> RecordDict:
     """The RecordDict of one server -> client message. `threads` > 0: the run's torch thread count, which the node
-    sets before it computes anything (so it computes what the memory engine does, whatever its own default)."""
+    sets before it computes anything (so it computes what the memory engine does, whatever its own default).
+    `msg_id`: the message's own id, the same when it is sent again (a node that answered it already answers it again
+    from the state it had before it)."""
     rec = work_config(work, config_hash) if kind == TRAIN else ConfigRecord({"config-hash": config_hash})
     if threads > 0:
         rec["threads"] = int(threads)
+    if msg_id is not None:
+        rec["msg-id"] = msg_id
     if config is not None:
         # the resolved modfl config, from which the client builds its node (JSON: a ConfigRecord holds no dicts)
         rec["config"] = json.dumps(config, sort_keys=True)
