@@ -343,6 +343,7 @@ root-certificates = "{certs / 'ca.crt'}"
             raise SystemExit(f"[loopback] flwr {' '.join(a)} failed: {(r.stderr or r.stdout).strip()[-2000:]}")
         return r
 
+    supervisor: Supervisor | None = None
     try:
         start("superlink", [str(BIN / "flower-superlink"), "--host", "127.0.0.1", "--port", str(port),
                             "--ssl-ca-certfile", str(certs / "ca.crt"), "--ssl-certfile", str(certs / "server.pem"),
@@ -390,7 +391,6 @@ root-certificates = "{certs / 'ca.crt'}"
             killer = threading.Thread(target=kill_after_hello, args=(procs, args.kill_node, work / "runs"),
                                       daemon=True)
             killer.start()
-        supervisor = None
         if args.restart_node is not None:
             supervisor = Supervisor(args.restart_node, start_node, procs, logs, args.restart_s, args.timeout)
             supervisor.start()
@@ -424,6 +424,9 @@ root-certificates = "{certs / 'ca.crt'}"
                           "serverapp_killed": serverapp_killed}), flush=True)
         return 0
     finally:
+        if supervisor is not None:      # no restart after this point: it would outlive the clean-up
+            supervisor.stop.set()
+            supervisor.join(60)
         # the SuperLink's SuperExec and ServerApps run detached (a session of their own): stop them by id too
         below = _descendants(procs[0].pid) if procs else []
         for p in reversed(procs):
