@@ -115,6 +115,37 @@ def _add_epsilon(rows: list[dict], privacy, target: float | None = None) -> None
                 r["noise_for_target"] = noise_for_epsilon(target, r["dp_releases"], privacy.delta)
 
 
+def _print_cost(rows: list[dict], privacy, target_epsilon: float | None, clients: int, rounds: int) -> None:
+    """`modfl cost`'s table, its footnotes and each method's predicted epsilon."""
+    t = Table(title=f"communication cost, n={clients}, R={rounds} (GB = 1e9 bytes)")
+    for c in ("method", "strategy", "GB", "bytes", "", "formula"):
+        t.add_column(c, justify="right" if c in ("GB", "bytes") else "left")
+    notes: dict[str, list] = {}           # note text -> [number, methods]: one footnote per distinct note
+    for r in rows:
+        if r["bytes_low"] is None:
+            t.add_row(escape(r["method"]), escape(r["strategy"]), "-", "-", "", escape(r["note"]))
+            continue
+        b = f"{r['bytes_low']:,}" if r["exact"] else f"{r['bytes_low']:,} .. {r['bytes_high']:,}"
+        g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
+        mark = ""
+        if r["note"]:
+            entry = notes.setdefault(r["note"], [len(notes) + 1, []])
+            entry[1].append(r["method"])
+            mark = f"[{entry[0]}]"
+        t.add_row(escape(r["method"]), escape(r["strategy"]), g, b, "exact" if r["exact"] else f"bound {mark}",
+                  escape(r["formula"]))
+    out.print(t)
+    for text, (num, methods) in notes.items():
+        out.print(escape(f"[{num}] {', '.join(methods)}: {text}"), highlight=False)
+    for r in rows if privacy is not None else ():
+        if "epsilon" in r:
+            out.print(escape(f"{r['method']}: {r['dp_releases']} Gaussian releases (--dp {privacy.mode}, z = "
+                             f"{privacy.noise_multiplier:g}): epsilon {r['epsilon']:.3f} at delta {privacy.delta:g}"
+                             + (f"; z = {r['noise_for_target']:.4f} ends it at epsilon {target_epsilon:g}"
+                                if "noise_for_target" in r else "")),
+                      highlight=False)
+
+
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def cost(
     ctx: typer.Context,
@@ -155,33 +186,7 @@ def cost(
     if as_json:
         sys.stdout.write(json.dumps(rows) + "\n")
         return
-    t = Table(title=f"communication cost, n={clients}, R={rounds} (GB = 1e9 bytes)")
-    for c in ("method", "strategy", "GB", "bytes", "", "formula"):
-        t.add_column(c, justify="right" if c in ("GB", "bytes") else "left")
-    notes: dict[str, list] = {}           # note text -> [number, methods]: one footnote per distinct note
-    for r in rows:
-        if r["bytes_low"] is None:
-            t.add_row(escape(r["method"]), escape(r["strategy"]), "-", "-", "", escape(r["note"]))
-            continue
-        b = f"{r['bytes_low']:,}" if r["exact"] else f"{r['bytes_low']:,} .. {r['bytes_high']:,}"
-        g = f"{r['gb_low']:.4f}" if r["exact"] else f"{r['gb_low']:.4f} .. {r['gb_high']:.4f}"
-        mark = ""
-        if r["note"]:
-            entry = notes.setdefault(r["note"], [len(notes) + 1, []])
-            entry[1].append(r["method"])
-            mark = f"[{entry[0]}]"
-        t.add_row(escape(r["method"]), escape(r["strategy"]), g, b, "exact" if r["exact"] else f"bound {mark}",
-                  escape(r["formula"]))
-    out.print(t)
-    for text, (num, methods) in notes.items():
-        out.print(escape(f"[{num}] {', '.join(methods)}: {text}"), highlight=False)
-    for r in rows if privacy is not None else ():
-        if "epsilon" in r:
-            out.print(escape(f"{r['method']}: {r['dp_releases']} Gaussian releases (--dp {privacy.mode}, z = "
-                             f"{privacy.noise_multiplier:g}): epsilon {r['epsilon']:.3f} at delta {privacy.delta:g}"
-                             + (f"; z = {r['noise_for_target']:.4f} ends it at epsilon {target_epsilon:g}"
-                                if "noise_for_target" in r else "")),
-                      highlight=False)
+    _print_cost(rows, privacy, target_epsilon, clients, rounds)
 
 
 @app.command()

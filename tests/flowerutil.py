@@ -15,6 +15,7 @@ from flwr.app import Context, RecordDict
 from flwr.supercore.inflatable.inflatable_object import get_all_nested_objects
 from flwr.supercore.inflatable.inflatable_utils import inflate_object_from_contents
 
+from modfl.engines.flower import client_app
 from modfl.engines.flower.client_app import handle
 
 
@@ -30,6 +31,7 @@ class FakeGrid:
         self.silent, self.hold, self.down = set(), set(), set()
         self._held: dict[int, list] = {}        # node -> messages it will answer on release
         self._replies: dict[str, object] = {}   # message id -> reply
+        self._lost: dict[str, object] = {}      # message id -> its "node unavailable" error (never consumed)
         self._count = 0
 
     def get_node_ids(self):
@@ -70,7 +72,9 @@ class FakeGrid:
         return [m.metadata.message_id for m in messages]
 
     def pull_messages(self, message_ids):
-        return [self._replies.pop(i) for i in list(message_ids) if i in self._replies]
+        ids = list(message_ids)
+        return ([self._lost[i] for i in ids if i in self._lost]
+                + [self._replies.pop(i) for i in ids if i in self._replies])
 
     def send_and_receive(self, messages, timeout=None):
         ids = self.push_messages(messages)
@@ -83,14 +87,29 @@ class FakeGrid:
             self._replies[m.metadata.message_id] = self._answer(m)
 
     def offline(self, node):
-        """The node's heartbeat stops: what it was sent is lost (Flower's NODE_UNAVAILABLE error replies)."""
+        """The node's heartbeat stops: what it was sent is lost (Flower's NODE_UNAVAILABLE error replies). As a
+        SuperLink does, the error stays the message's reply: every later pull of that message id gets it again."""
         self.down.add(node)
         for m in self._held.pop(node, []):
-            self._replies[m.metadata.message_id] = self._reply(
+            self._lost[m.metadata.message_id] = self._reply(
                 m, 0, None, SimpleNamespace(code=5, reason="Error: Node Unavailable"))
 
     def online(self, node):
         self.down.discard(node)
+
+    def lose_reply(self, m):
+        """The node answered `m`, but its reply never reached the SuperLink (the node died first): the message is
+        reported lost ("node unavailable"), as a SuperLink does once the node's heartbeat stopped."""
+        self._replies.pop(m.metadata.message_id, None)
+        self._lost[m.metadata.message_id] = self._reply(m, 0, None,
+                                                        SimpleNamespace(code=5, reason="Error: Node Unavailable"))
+
+    def restart(self, node):
+        """The node's SuperNode is restarted: a fresh Context (Flower keeps nothing of it), no node built yet."""
+        ctx = self.contexts[node]
+        self.contexts[node] = Context(run_id=1, node_id=node, node_config=ctx.node_config, state=RecordDict(),
+                                      run_config={})
+        client_app._NODES.clear()
 
     def _wire(self, content: RecordDict) -> RecordDict:
         if not self.serialize:

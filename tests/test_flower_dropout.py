@@ -137,8 +137,12 @@ def test_a_node_lost_in_a_phase_and_back_gets_its_message_again_and_the_run_equa
             return ids
 
     grid = Lost(3)
-    fl = _run(cfg, tmp_path, grid)
+    # a reply timeout, so a server that never takes the rejoined node's reply fails instead of waiting forever
+    fl = _run(cfg, tmp_path, grid, reply_timeout_s=20)
     assert grid.gone
+    # sent twice, lost once: the lost message's error (which Flower hands out on every pull) is not read again
+    again = [m for m in grid.sent if m.metadata.group_id == "r0p0" and m.metadata.dst_node_id == FIRST + 1]
+    assert len(again) == 2
     assert all(torch.equal(fl.federation.global_state[k], mem.federation.global_state[k])
                for k in mem.federation.global_state)
     assert not (tmp_path / CLOSURES_DIR).exists()
@@ -306,3 +310,43 @@ def test_a_node_that_never_got_phase_2s_message_ends_holding_the_global_model(tm
     assert [p.name for p in (tmp_path / CLOSURES_DIR).glob("*.json")] == ["r0000-p1.json"]
     g = fl.federation.global_state
     assert all(torch.equal(st[k], g[k]) for st in states.values() for k in fl.federation.key_module)
+
+
+def test_a_resumed_deployment_logs_each_rounds_messages_once_and_keeps_the_replayed_ones_apart(tmp_path):
+    """flower_messages.csv after a ServerApp killed in round 2 (its messages sent and logged) and resumed from round
+    1's checkpoint: the rows of round 2 are there once (the resumed run's), the killed run's round-2 rows are in
+    flower_messages.replayed.csv, and the log's tensor bytes still add up to the ledger."""
+    from modfl.engines.flower.server import LOG_FILE, REPLAYED_FILE
+    from modfl.engines.flower.server_app import run_deployed
+    cfg = _config("adaptive", clients=3, rounds=3)
+    cfg["run"]["out"] = str(tmp_path / "runs")
+
+    class Dies(FakeGrid):
+        """The ServerApp dies waiting for round 2's first replies: their messages went out and are logged."""
+        def pull_messages(self, message_ids):
+            if any(m.metadata.group_id == "r2p0" for m in self.sent):
+                raise KeyboardInterrupt
+            return super().pull_messages(message_ids)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_deployed(Dies(3), cfg, wait_nodes_s=5)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    before = list(csv.DictReader((run_dir / LOG_FILE).open()))
+    killed_r2 = [r for r in before if r["round"] == "2"]
+    assert killed_r2
+    run_deployed(FakeGrid(3), cfg, wait_nodes_s=5)
+    rows = list(csv.DictReader((run_dir / LOG_FILE).open()))
+    keys = [tuple(r[k] for k in ("round", "phase_index", "client", "kind", "record", "direction"))
+            for r in rows if r["round"] != "-1"]      # round -1: each session's hellos and restores
+    assert len(keys) == len(set(keys)) and {k[0] for k in keys} == {"0", "1", "2"}
+    assert list(csv.DictReader((run_dir / REPLAYED_FILE).open())) == killed_r2
+    # what the ledger counts, per round, phase, client and direction, crossed in the log's messages once
+    moved, counted = {}, {}
+    for r in rows:
+        if int(r["tensor_bytes"]) and (r["record"] in ("download", "update") or r["record"].startswith("broadcast-")):
+            k = (r["round"], r["phase_index"], r["client"], r["direction"])
+            moved[k] = moved.get(k, 0) + int(r["tensor_bytes"])
+    for r in _ledger(run_dir):
+        k = (r["round"], r["phase_index"], r["client"], r["direction"])
+        counted[k] = counted.get(k, 0) + int(r["bytes"])
+    assert moved == counted
