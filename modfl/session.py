@@ -216,7 +216,9 @@ def resolve_attack(given: Mapping[str, Any], flags: Mapping[str, Any], where: st
     table = dict(given)
     table.update({key: flags[flag] for flag, key in ATTACK_FLAGS.items() if flags.get(flag) is not None})
     attack = resolve_params(ATTACK_PARAMS, table, f"{where} [attack]")
-    parse_attack(attack["kind"], attack["attackers"])
+    if not parse_attack(attack["kind"], attack["attackers"]).active and attack["attackers"] != 1:
+        raise ConfigError(f"--attackers {attack['attackers']} needs --attack KIND (e.g. --attack signflip:4); "
+                          "without it no client attacks")
     return attack
 
 

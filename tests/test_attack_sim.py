@@ -87,3 +87,22 @@ def test_a_suite_method_sets_the_attack(tmp_path):
                     'attack = { kind = "signflip:10", attackers = 1 }\naggregate = { rule = "median" }\n')
     runs = {r.method: r.config for r in load_suite(path).plan(tmp_path / "out")}
     assert "attack" not in runs["t1"] and runs["t1-hit"]["attack"] == {"kind": "signflip:10", "attackers": 1}
+
+
+def test_attackers_without_an_attack_are_refused():
+    with pytest.raises(ConfigError, match="--attackers 3 needs --attack"):
+        toy_federation("fedavg", rounds=1, attackers=3)
+
+
+def test_on_value_uploads_the_attack_scales_the_change_not_the_weights():
+    """FedLAMA's syncs upload values: the attacker sends base + F (values - base), so -1 x is the change turned
+    around, not the weights negated (which would be a different, far larger attack)."""
+    from modfl.core.attack import Attack
+    base = {"w": torch.tensor([1.0, 2.0])}
+    values = {"w": torch.tensor([1.5, 1.0])}
+    assert Attack("signflip", 1.0).apply(values, base)["w"].tolist() == [0.5, 3.0]
+    assert Attack("scale", 3.0).apply(values, base)["w"].tolist() == [2.5, -1.0]
+    hit = toy_federation("fedlama", rounds=2, clients=5, attack="signflip:1", attackers=1,
+                         extra={"warmup_rounds": 0}).federation
+    hit.run()
+    assert all(bool(torch.isfinite(v).all()) for v in hit.global_state.values() if v.is_floating_point())

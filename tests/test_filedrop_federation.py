@@ -280,6 +280,13 @@ def test_client_sampling_over_filedrop_equals_memory_bitwise(strategy, tmp_path,
     assert list_quarantine(DropLayout(run / "drop")) == []
 
 
+def test_a_quorum_larger_than_the_sampled_cohort_is_refused_in_one_line(tmp_path):
+    fed = DropFed(tmp_path, flags=("--clients-per-round", "1"))
+    res = fed.serve("--deadline", "600", "--quorum", "2")
+    assert res.returncode != 0 and "Traceback" not in res.stderr, res.stderr
+    assert "quorum 2 exceeds the phase's 1 participants" in res.stderr.strip().splitlines()[-1]
+
+
 def _drive(fed: DropFed, before_client=None, rounds: int = 12) -> str:
     """Serve and step every robot until the federation finishes; `before_client(name)` runs before each robot step
     (returns False to skip the ordinary step). Returns the server's last output."""

@@ -350,3 +350,32 @@ def test_a_resumed_deployment_logs_each_rounds_messages_once_and_keeps_the_repla
         k = (r["round"], r["phase_index"], r["client"], r["direction"])
         counted[k] = counted.get(k, 0) + int(r["bytes"])
     assert moved == counted
+
+
+def test_a_quorum_larger_than_a_sampled_cohort_is_refused_before_its_work_goes_out(tmp_path):
+    cfg = _config("fedavg", clients=4, rounds=1, clients_per_round=2)
+    grid = FakeGrid(4)
+    with pytest.raises(UserError) as e:
+        _run(cfg, tmp_path, grid, deadline_s=5, quorum=3)
+    msg = str(e.value)
+    assert "\n" not in msg and "quorum 3 exceeds the phase's 2 participants" in msg
+    assert not [m for m in grid.sent if m.metadata.message_type == wire.TRAIN]
+
+
+def test_a_reply_claiming_more_samples_than_enrolled_or_without_its_metrics_is_left_out(tmp_path):
+    class Liar(FakeGrid):
+        def _answer(self, m):
+            reply = super()._answer(m)
+            if (m.metadata.dst_node_id == FIRST + 2 and m.metadata.message_type == wire.TRAIN
+                    and reply.content is not None):
+                if m.metadata.group_id == "r0p0":
+                    reply.content["metrics"]["num-examples"] = 10 ** 6
+                else:
+                    del reply.content["metrics"]["num-examples"]
+            return reply
+
+    fl = _run(_config(rounds=2), tmp_path, Liar(3), deadline_s=30, quorum=2)
+    assert fl.federation.state.next_round == 2
+    r0 = json.loads((tmp_path / CLOSURES_DIR / "r0000-p0.json").read_text())
+    r1 = json.loads((tmp_path / CLOSURES_DIR / "r0001-p0.json").read_text())
+    assert "enrolled with 24" in r0["rejected"]["2"] and "malformed reply" in r1["rejected"]["2"]

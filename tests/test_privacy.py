@@ -194,9 +194,12 @@ def test_cost_predicts_the_runs_releases_and_epsilon(capsys):
 def test_the_noise_for_a_target_epsilon_is_the_smallest_that_stays_within_it(target, k):
     from modfl.privacy.accountant import noise_for_epsilon
     z = noise_for_epsilon(target, k, 1e-5)
-    assert epsilon(z, k, 1e-5) <= target < epsilon(z * (1 - 2e-4), k, 1e-5)
-    with pytest.raises(ConfigError, match="must be > 0"):
-        noise_for_epsilon(0.0, k, 1e-5)
+    assert epsilon(z, k, 1e-5) <= target < epsilon(z - 1e-3, k, 1e-5)    # within 1e-3 of the smallest
+    assert round(z, 4) == z                                               # rounded up to what a config holds
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ConfigError, match="finite number > 0"):
+            noise_for_epsilon(bad, k, 1e-5)
+    assert noise_for_epsilon(1e9, k, 1e-5) == 1e-3         # a target no noise can miss: the bracket's low end
 
 
 def test_cost_gives_the_noise_multiplier_that_ends_a_run_at_the_target(capsys):
@@ -241,3 +244,25 @@ def test_torchs_own_refusal_of_nan_in_training_is_the_same_one_line():
 
     with pytest.raises(RuntimeError, match="cannot infer the shape"):
         _finite_loss(Broken(), None)
+
+
+def test_noised_running_variances_are_kept_at_or_above_zero():
+    """Central noise of std zC/n lands on BatchNorm's running_var too; one below 0 would make BatchNorm in eval mode
+    (evaluation, phase 2's frozen modules) output NaN. The server clamps it to 0 after applying the aggregate
+    (statedict.clamp_variances: post-processing, no privacy cost), and the run goes on."""
+    run = _run(rounds=2, dp="central", noise_multiplier=50.0, clip=1.0)
+    var = {k: v for k, v in run.global_state.items() if k.endswith("running_var")}
+    assert var and all(bool((v >= 0).all()) for v in var.values())
+    assert any(bool((v == 0).any()) for v in var.values())      # some were pushed below 0 and clamped
+
+
+def test_without_noise_the_clamp_changes_nothing():
+    from modfl.core.statedict import clamp_variances
+    state = {"bn.running_var": torch.tensor([0.5, 0.0, 2.0]), "bn.running_mean": torch.tensor([-1.0, 0.0, 1.0])}
+    before = {k: v.clone() for k, v in state.items()}
+    clamp_variances(state, state)
+    assert all(torch.equal(state[k], before[k]) for k in state)
+    state["bn.running_var"][0] = -0.25
+    clamp_variances(state, ["bn.running_var"])
+    assert state["bn.running_var"].tolist() == [0.0, 0.0, 2.0] and torch.equal(state["bn.running_mean"],
+                                                                               before["bn.running_mean"])

@@ -9,6 +9,9 @@ craft the message it signs):
   scale:F       F u           (a scaled update: F = 1e6 takes the mean wherever it likes)
   signflip[:F]  -F u          (F = 1: the update turned around)
 
+(a phase that uploads values — FedLAMA's syncs — gets base + F u, u the change since the client's model before it
+trained, so the attack is the same whatever the strategy uploads).
+
 `attackers = N`: clients 0..N-1 attack (the partitions are IID or seeded, so which ids does not matter). This is an
 experiment knob of the in-memory engine only: a deployment's robots never read it (session.check_config refuses it
 with another transport), and a run with an attack says so in its summary and identity.
@@ -45,10 +48,15 @@ class Attack:
     def hostile(self, client_id: int) -> bool:
         return self.active and 0 <= client_id < self.attackers
 
-    def apply(self, update: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """What the attacker sends instead of `update` (integer tensors, which are not averaged, unchanged)."""
+    def apply(self, update: Mapping[str, torch.Tensor],
+              base: Mapping[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """What the attacker sends instead of `update` (integer tensors, which are not averaged, unchanged). `base`:
+        the phase uploads values, not changes (FedLAMA's syncs), so the change since `base` (the client's model
+        before it trained) is what gets scaled: it sends base + f (values - base)."""
         f = self.factor if self.kind == "scale" else -self.factor
-        return {k: v * f if v.is_floating_point() else v for k, v in update.items()}
+        if base is None:
+            return {k: v * f if v.is_floating_point() else v for k, v in update.items()}
+        return {k: base[k] + f * (v - base[k]) if v.is_floating_point() else v for k, v in update.items()}
 
 
 def parse_attack(kind: str | None, attackers: int = 1, where: str = "--attack") -> Attack:

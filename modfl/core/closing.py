@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 from modfl.core.atomic import atomic_write_bytes
 from modfl.core.params import Param
+from modfl.errors import UserError
 
 # the phase-closing options (declared once: the file drop's transports, `modfl drop serve`'s flags and Flower's)
 CLOSING_PARAMS = (
@@ -37,6 +38,13 @@ class Closing:
     def of(cls, deadline_s: float = 0.0, quorum: int = 0) -> "Closing":
         """From the options' values (0 means "not set")."""
         return cls(deadline_s or None, quorum or None)
+
+    def check_reachable(self, participants: int, where: str) -> None:
+        """A quorum larger than the phase's participants (a sampled cohort of --clients-per-round) could never be met,
+        so the phase would wait for everyone after all: refused in one line before its work goes out."""
+        if self.deadline_s is not None and (self.quorum or 1) > participants:
+            raise UserError(f"{where}: quorum {self.quorum} exceeds the phase's {participants} participants "
+                            f"(--clients-per-round?); give a quorum of at most {participants}")
 
     def due(self, waited_s: float, arrived: int) -> bool:
         """Whether a phase whose work went out `waited_s` ago, with `arrived` answers in, closes without the rest."""

@@ -30,7 +30,7 @@ from modfl.core.privacy import CentralDP, Privacy
 from modfl.core import integrity
 from modfl.core.rundir import DIGEST_KEY, RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
-from modfl.core.statedict import apply_delta
+from modfl.core.statedict import apply_delta, clamp_variances
 from modfl.core.strategy import Phase, PhaseResult, Strategy
 from modfl.core.task import Task
 from modfl.core.transport import PhaseWork, Transport
@@ -346,6 +346,7 @@ class Federation:
             agg = acc.finalize()
             if phase.apply:
                 apply_delta(self.global_state, agg.update)
+                clamp_variances(self.global_state, agg.update)
                 if self.coding is not None:
                     self.coding.changed(agg.update)
             similarity, update, weights = agg.similarity, agg.update, agg.weights

@@ -35,6 +35,19 @@ def apply_delta(state: dict[str, torch.Tensor], update: Mapping[str, torch.Tenso
         state[k].add_(d.to(state[k].dtype))
 
 
+VARIANCE_SUFFIX = "running_var"     # torch BatchNorm's running variance buffers
+
+
+def clamp_variances(state: dict[str, torch.Tensor], keys) -> None:
+    """A running variance is a variance: after the server adds an aggregate, one below 0 is set to 0. Only a
+    noised (DP), lossy-coded or attacked aggregate can push one there (the mean of clients' variances cannot); a
+    negative one makes BatchNorm in eval mode (evaluation, and the frozen modules of phase 2) output NaN. Under DP this
+    is post-processing of the release: it costs no privacy."""
+    for k in keys:
+        if k.endswith(VARIANCE_SUFFIX) and k in state and state[k].is_floating_point():
+            state[k].clamp_(min=0)
+
+
 def nbytes(tensors: Mapping[str, torch.Tensor]) -> int:
     return int(sum(t.numel() * t.element_size() for t in tensors.values()))
 

@@ -111,8 +111,8 @@ def local_update(model: nn.Module, partition: ModulePartition, samples: Sequence
 
 # torch's words for a refusal of non-finite values (`inf`, `nan`, "non-finite"), as whole words: not "infer", "info"
 _NON_FINITE = re.compile(r"\b(nan|inf)\b|non-finite|not finite", re.IGNORECASE)
-DIVERGED_HINT = ("the model this client started from has diverged; lower --lr or the DP noise (--noise-multiplier), "
-                 "raise --clip, or use a robust --aggregate")
+DIVERGED_HINT = ("the model this client started from has diverged; lower --lr or the DP noise (--noise-multiplier; "
+                 "its std is z x --clip), or use a robust --aggregate")
 
 
 def _finite_loss(model: nn.Module, batch: Any):

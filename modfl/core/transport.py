@@ -188,7 +188,7 @@ class ClientNode:
             upd = self.privacy.privatize(upd, w.upload_keys, derive_seed(self.run_seed, "dp-local", w.round,
                                                                          w.phase_index, self.client_id))
         if self.attack is not None and w.upload_keys:
-            upd = self.attack.apply(upd)
+            upd = self.attack.apply(upd, before if w.upload_values else None)
         if self.coding is not None:
             upd = self.coding.encode_upload(upd, w.upload_keys, w.upload_values, w.train_modules,
                                             (self.run_seed, "up", w.round, w.phase_index, self.client_id))

@@ -8,6 +8,7 @@ amplification is claimed), so the run's privacy loss is the self-composition of 
 from __future__ import annotations
 
 import functools
+import math
 
 from modfl.errors import ConfigError
 
@@ -42,11 +43,13 @@ def noise_for_epsilon(target: float, releases: int, delta: float, tol: float = 1
     """The smallest noise multiplier z (to `tol` relative) whose `releases` Gaussian(z) mechanisms stay within epsilon
     `target` at `delta`: what `modfl cost --target-epsilon` prints, so a suite can fix z for a run of known length.
     epsilon falls as z grows, so a bisection on z finds it."""
-    if target <= 0:
-        raise ConfigError(f"--target-epsilon must be > 0 (got {target:g})")
+    if not math.isfinite(target) or target <= 0:
+        raise ConfigError(f"--target-epsilon must be a finite number > 0 (got {target:g})")
     if releases <= 0:
         return 0.0
     lo, hi = 1e-3, 1.0
+    if epsilon(lo, releases, delta) <= target:
+        return lo           # (almost) no noise is needed for so large a target
     while epsilon(hi, releases, delta) > target:
         lo, hi = hi, hi * 2
         if hi > 1e6:
@@ -55,4 +58,5 @@ def noise_for_epsilon(target: float, releases: int, delta: float, tol: float = 1
     while hi - lo > tol * hi:
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if epsilon(mid, releases, delta) > target else (lo, mid)
-    return hi
+    # rounded up to 4 decimals, so the figure a user copies into a config stays within the target
+    return math.ceil(hi * 1e4) / 1e4

@@ -299,6 +299,8 @@ class FlowerTransport(Transport):
     # -- the Transport contract ------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
         r, pi = work.round, work.phase_index
+        if self.closing is not None:
+            self.closing.check_reachable(len(work.clients), f"round {r} phase {pi}")
         self._where = (r, pi)
         self._planned = tuple(sorted(work.clients))
         wanted, absent = list(self._planned), ()
@@ -318,7 +320,7 @@ class FlowerTransport(Transport):
                                      **({"rejected": {str(c): why for c, why in sorted(rejected.items())}}
                                         if rejected else {}))
             if late:
-                print(f"[modfl] round {r} phase {pi}: deadline reached, closing with {len(got)} of {len(wanted)} "
+                print(f"[modfl] round {r} phase {pi}: deadline reached, closing with {len(replies)} of {len(wanted)} "
                       f"(absent: {', '.join(map(str, late))}; their late replies are ignored)", flush=True)
         self._absent = tuple(sorted(set(absent) | set(late) | set(rejected)))
         for cid in sorted(replies):
@@ -340,8 +342,16 @@ class FlowerTransport(Transport):
             except (UserError, CodecError) as e:
                 rejected[cid] = str(e)
                 continue
+            except (KeyError, TypeError) as e:           # a record without its fields (num-examples, ...)
+                rejected[cid] = f"malformed reply ({type(e).__name__}: {str(e)[:120]})"
+                continue
             except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
                 rejected[cid] = f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})"
+                continue
+            enrolled = self.samples.get(cid)
+            if enrolled is not None and not 0 < reply.num_samples <= enrolled:
+                # its weight is capped by what it enrolled with (the loop refuses it too: here it can be left out)
+                rejected[cid] = f"claims {reply.num_samples} samples but enrolled with {enrolled}"
                 continue
             bad = non_finite(tensors)
             big = too_large_to_average(tensors) if bad is None else None

@@ -285,6 +285,7 @@ class FileDropTransport(Transport):
     # -- Transport -----------------------------------------------------------------------------------------------------------
     def run_phase(self, work: PhaseWork) -> Iterator[Reply]:
         r, p = work.round, work.phase_index
+        self.closing.check_reachable(len(work.clients), f"round {r} phase {p}")
         if p == 0:
             self._prune_accepted(r)
         body = {"clients": [self.names[c] for c in work.clients], "train_modules": list(work.train_modules),
