@@ -23,7 +23,7 @@ from modfl.core.coding import split_codec_state
 from modfl.core.nodes import ClientData, build_node  # noqa: F401  (ClientData: part of this module's API)
 from modfl.core.rundir import load_tensors, save_tensors
 from modfl.core.transport import ClientNode, PhaseWork
-from modfl.errors import UserError
+from modfl.errors import TrainingDiverged, UserError
 from modfl.transports.filedrop.enrolment import Bundle, read_bundle
 from modfl.transports.filedrop.layout import DropLayout
 from modfl.transports.filedrop.faults import Backoff, transient_os_error
@@ -37,6 +37,11 @@ _EVAL = 1 << 30          # sorts a round's evaluation request after all of its p
 _PHASE_DIR = re.compile(r"^p(\d+)$")
 _ROUND_DIR = re.compile(r"^r(\d{4,})$")
 
+
+
+# what a robot whose training diverged tells its operator to do next
+_DIVERGED_NEXT = ("Look at the federation's last accepted updates; the phase can close without this robot (modfl drop "
+                  "serve --deadline S --quorum Q), and its next step then catches up")
 
 def parse_shard(text: str) -> tuple[int, int]:
     m = re.fullmatch(r"(\d+)/(\d+)", text.strip())
@@ -188,8 +193,13 @@ class _Step:
                       tuple(body["upload_keys"]), int(body["local_epochs"]), bool(body["upload_values"]))
         # always train: the client's own state must advance as training leaves it (what the broadcast does
         # not overwrite stays local), also when this is a redo after a kill
-        reply = self.node().work(w)
         sent = self.sent_path(tag)
+        try:
+            reply = self.node().work(w)
+        except TrainingDiverged as e:       # a NaN/Inf loss: the update would not be finite either
+            sent.unlink(missing_ok=True)
+            raise UserError(f"{self.me}: round {r} phase {p}: the trained update is not finite ({e}); "
+                            f"not publishing it. {_DIVERGED_NEXT}") from None
         self.refuse_unusable(r, p, reply.update, sent)
         upd = _kept_update(sent, work.digest)
         if upd is None:
@@ -218,9 +228,7 @@ class _Step:
             return
         sent.unlink(missing_ok=True)
         raise UserError(f"{self.me}: round {r} phase {p}: the trained update {what.format(bad)}: training diverged, "
-                        "most likely from the model the server sent); not publishing it. Look at the federation's "
-                        "last accepted updates; the phase can close without this robot (modfl drop serve --deadline S "
-                        "--quorum Q), and its next step then catches up")
+                        f"most likely from the model the server sent); not publishing it. {_DIVERGED_NEXT}")
 
     def broadcast(self, r: int, p: int, tag: str) -> bool:
         """Apply the broadcast that closes phase (r, p) if it names this client; False: wait (the update is
