@@ -30,6 +30,7 @@ from modfl.core.privacy import CentralDP, Privacy
 from modfl.core import integrity
 from modfl.core.rundir import DIGEST_KEY, RunDir, atomic_write_text, load_tensors, read_json, save_tensors
 from modfl.core.seeding import derive_seed, seed_everything
+from modfl.core.nodes import attack_of
 from modfl.core.statedict import apply_delta, clamp_variances
 from modfl.core.strategy import Phase, PhaseResult, Strategy
 from modfl.core.task import Task
@@ -585,8 +586,7 @@ class Federation:
             "codec": self.codec_summary(),
             "aggregate": self.aggregator.spec(),
             "privacy": self.privacy_summary(),
-            **({"attack": self.config["attack"]} if (self.config.get("attack") or {}).get("kind", "none") != "none"
-               else {}),
+            **({"attack": self.config["attack"]} if attack_of(self.config).active else {}),
             "rounds_completed": self.state.next_round,
             "rounds_planned": self.rounds,
             "clients": len(self.client_ids),

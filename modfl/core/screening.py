@@ -49,3 +49,32 @@ def too_large_to_average(tensors: Mapping[str, torch.Tensor]) -> str | None:
         if not float(torch.linalg.vector_norm(t, dtype=torch.float64)) ** 2 <= SQ_NORM_LIMIT:
             return n
     return None
+
+
+class Unusable(Exception):
+    """An update the server cannot aggregate; `str(e)` is the reason a transport records (quarantine, closure)."""
+
+
+def decoded_for_screening(decode, update: Mapping[str, torch.Tensor]) -> Mapping[str, torch.Tensor]:
+    """What the server would aggregate of `update` (`PhaseWork.decode_upload`, None: the update itself); a coded
+    update that does not decode raises Unusable with the reason."""
+    if decode is None:
+        return update
+    from modfl.core.codec import CodecError
+    try:
+        return decode(update)
+    except CodecError as e:
+        raise Unusable(str(e)) from None
+    except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
+        raise Unusable(f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})") from None
+
+
+def unusable_values(tensors: Mapping[str, torch.Tensor]) -> str | None:
+    """Why these (decoded) tensors cannot be averaged — a NaN/Inf, or values whose squares overflow — or None."""
+    bad = non_finite(tensors)
+    if bad is not None:
+        return f"tensor {bad!r} holds NaN or Inf"
+    big = too_large_to_average(tensors)
+    if big is not None:
+        return f"tensor {big!r} has values too large to average (its squared norm is beyond float32's range)"
+    return None

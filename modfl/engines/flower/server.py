@@ -33,9 +33,8 @@ from flwr.serverapp import Grid  # noqa: E402
 
 from modfl.core.atomic import atomic_write_text  # noqa: E402
 from modfl.core.closing import Closing, Closures  # noqa: E402
-from modfl.core.codec import CodecError  # noqa: E402
 from modfl.core.coding import split_codec_state  # noqa: E402
-from modfl.core.screening import non_finite, too_large_to_average  # noqa: E402
+from modfl.core.screening import Unusable, decoded_for_screening, unusable_values  # noqa: E402
 from modfl.core.transport import PhaseWork, Reply, Transport  # noqa: E402
 from modfl.engines.flower import wire  # noqa: E402
 from modfl.engines.flower.client_app import config_hash  # noqa: E402
@@ -338,26 +337,21 @@ class FlowerTransport(Transport):
         for cid in sorted(got):
             try:
                 reply = wire.parse_reply(got[cid], cid, layout)
-                tensors = work.decode_upload(reply.update) if work.decode_upload is not None else reply.update
-            except (UserError, CodecError) as e:
+                tensors = decoded_for_screening(work.decode_upload, reply.update)
+            except (UserError, Unusable) as e:
                 rejected[cid] = str(e)
                 continue
             except (KeyError, TypeError) as e:           # a record without its fields (num-examples, ...)
                 rejected[cid] = f"malformed reply ({type(e).__name__}: {str(e)[:120]})"
-                continue
-            except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
-                rejected[cid] = f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})"
                 continue
             enrolled = self.samples.get(cid)
             if enrolled is not None and not 0 < reply.num_samples <= enrolled:
                 # its weight is capped by what it enrolled with (the loop refuses it too: here it can be left out)
                 rejected[cid] = f"claims {reply.num_samples} samples but enrolled with {enrolled}"
                 continue
-            bad = non_finite(tensors)
-            big = too_large_to_average(tensors) if bad is None else None
-            if bad is not None or big is not None:
-                rejected[cid] = (f"tensor {bad!r} holds NaN or Inf" if bad is not None else
-                                 f"tensor {big!r} has values too large to average")
+            why = unusable_values(tensors)
+            if why is not None:
+                rejected[cid] = why
                 continue
             replies[cid] = reply
         return replies, rejected

@@ -23,7 +23,8 @@ from typing import Callable, Iterator, Mapping, Sequence
 import torch
 
 from modfl.core.closing import Closing, Closures
-from modfl.core.codec import CodecError, layout_bytes
+from modfl.core.screening import Unusable, decoded_for_screening, unusable_values
+from modfl.core.codec import layout_bytes
 from modfl.core.observer import RunPaused
 from modfl.core.transport import PhaseWork, Reply, Transport
 from modfl.errors import UserError
@@ -33,7 +34,7 @@ from modfl.transports.filedrop.faults import kill_point
 from modfl.transports.filedrop.layout import DropLayout, scan
 from modfl.transports.filedrop.keys import fingerprint
 from modfl.transports.filedrop.message import (Incomplete, Limits, Rejected, digest, open_message, pack, peek, publish,
-                                               spec_of, tensors_digest, too_large_to_average)
+                                               spec_of, tensors_digest)
 from modfl.transports.filedrop.names import SERVER
 from modfl.transports.filedrop.quarantine import QuarantineBook, QuarantineLimits
 
@@ -354,18 +355,12 @@ class FileDropTransport(Transport):
 
         def check(m) -> None:
             self.st.check_samples(name, m.body.get("samples"))
-            tensors = m.tensors
-            if work.decode_upload is not None:
-                try:
-                    tensors = work.decode_upload(m.tensors)     # what the server would aggregate
-                except CodecError as e:
-                    raise Rejected(str(e)) from None
-                except (ValueError, RuntimeError, IndexError) as e:      # a codec plugin's own failure
-                    raise Rejected(f"coded update does not decode ({type(e).__name__}: {str(e)[:120]})") from None
-            big = too_large_to_average(tensors)
-            if big is not None:
-                raise Rejected(f"tensor {big!r} has values too large to average (its squared norm is beyond float32's "
-                               "range)")
+            try:
+                why = unusable_values(decoded_for_screening(work.decode_upload, m.tensors))
+            except Unusable as e:
+                raise Rejected(str(e)) from None
+            if why is not None:
+                raise Rejected(why)
 
         msg = self._take(name, r, self.layout.update_path(name, r, p),
                          {"federation": self.st.federation, "kind": "update", "sender": name, "round": r, "phase": p,
